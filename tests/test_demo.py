@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from spread.benchmarks import demo_cache_name
 from spread.cli import main
 from spread.demo import DEMO_ALGOS, DEMO_BENCHMARK
 
@@ -28,7 +29,7 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
         assert f"| {algo} |" in printed
         results = out / "runs" / DEMO_BENCHMARK / algo / "default" / "seed0" / "results.json"
         assert json.loads(results.read_text())["status"] == "complete"
-    demo_files = sorted((data / f"{DEMO_BENCHMARK}_32px").glob("*.hdf5"))
+    demo_files = sorted((data / demo_cache_name(DEMO_BENCHMARK, 32)).glob("*.hdf5"))
     assert len(demo_files) == 2  # the smoke preset learns 2 tasks
     assert (out / "report" / "report.md").is_file()
     assert (out / "report" / "figures" / f"success_matrix_{DEMO_BENCHMARK}.png").is_file()

@@ -98,6 +98,21 @@ def test_existing_file_with_other_settings_is_an_error(tmp_path):
         record(ToyBench(), tmp_path, num_demos=2, tasks=[0], image_size=16)
 
 
+def test_demos_of_another_benchmark_version_are_never_reused(tmp_path, monkeypatch):
+    (path,) = record(ToyBench(), tmp_path, num_demos=2, tasks=[0])
+    assert read_task_demos(path).attrs["benchmark_version"] == ""
+    monkeypatch.setattr(ToyBench, "version", "2", raising=False)
+    with pytest.raises(ValueError, match=r"benchmark version\) \(.*''\), not \(.*'2'\)"):
+        record(ToyBench(), tmp_path, num_demos=2, tasks=[0])
+    assert read_task_demos(path).n_demos == 2  # the old file is left as it was
+    # an unfinished recording of the old version is discarded, not extended
+    path.rename(partial_path(path))
+    with pytest.warns(UserWarning, match="benchmark version ''"):
+        (again,) = record(ToyBench(), tmp_path, num_demos=3, tasks=[0])
+    assert read_task_demos(again).attrs["benchmark_version"] == "2"
+    assert attempts(again) == [0, 1, 2]  # recorded afresh
+
+
 def test_bad_arguments(tmp_path):
     with pytest.raises(IndexError):
         record(ToyBench(), tmp_path, tasks=[7])

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from spread import sweep
+from spread.benchmarks import demo_cache_name
 from spread.sweep import (
     REQUEST_FILE,
     RunSpec,
@@ -263,7 +264,7 @@ def test_real_trainer_smoke_run_then_skip(tmp_path: Path, monkeypatch) -> None:
     results = json.loads((spec.run_dir(tmp_path) / "results.json").read_text())
     assert results["status"] == "complete" and results["preset"] == "smoke"
     assert results["config"]["data"]["demo_dir"] == str(
-        (tmp_path / "demos" / "tabletop_object_32px").resolve()
+        (tmp_path / "demos" / demo_cache_name("tabletop_object", 32)).resolve()
     )
     assert (tmp_path / "report" / "table1.md").is_file()
     assert run_sweep([spec], tmp_path, backend="sequential", log=quiet, report=False).count("skipped") == 1

@@ -146,13 +146,17 @@ def test_actions_move_joints_and_close_gripper(benches):
     obs = obs0
     for _ in range(5):
         obs, *_ = env.step(np.array([1.0, 0, -1.0, 0, 0, 1.0, -1.0]))
-    dq = obs["joint_states"] - obs0["joint_states"]
+    # joint_states are the joints scaled from their limits to [-1, 1]: back to metres / radians
+    half_range = (env._arm_range[:, 1] - env._arm_range[:, 0]) / 2
+    dq = (obs["joint_states"] - obs0["joint_states"]) * half_range
     assert dq[0] > 0.05 and dq[2] < -0.05 and dq[3] > 0.3  # x right, z down, yaw turned
     assert abs(dq[1]) < 0.01  # y untouched
-    np.testing.assert_allclose(obs["gripper_states"], FINGER_OPEN, atol=2e-3)
+    np.testing.assert_allclose(obs["joint_states"], env.normalized_joints(), atol=1e-6)
+    assert np.all(np.abs(obs["joint_states"]) <= 1.0)
+    np.testing.assert_allclose(obs["gripper_states"], 1.0, atol=2e-3 / FINGER_OPEN)  # fully open
     for _ in range(5):
         obs, *_ = env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
-    assert np.all(obs["gripper_states"] < 0.003)  # closed on nothing
+    assert np.all(obs["gripper_states"] < 0.003 / FINGER_OPEN)  # closed on nothing
     env.close()
 
 

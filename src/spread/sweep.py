@@ -304,6 +304,7 @@ def demo_dir_for(spec: RunSpec, out: Path) -> Path:
     (The trainer's own default is a cache beside each run folder, which would record the same
     demonstrations once per method and override set.)
     """
+    from spread.benchmarks import demo_cache_name
     from spread.training.config import resolve_config
 
     given = [o.split("=", 1)[1] for o in spec.overrides if o.startswith("data.demo_dir=")]
@@ -311,7 +312,7 @@ def demo_dir_for(spec: RunSpec, out: Path) -> Path:
         return Path(given[-1]).expanduser()
     cfg = resolve_config(spec.benchmark, spec.algo, spec.seed, spec.preset, spec.overrides)
     root = Path(spec.demo_root) if spec.demo_root else Path(out) / "demos"
-    return root.resolve() / f"{spec.benchmark}_{cfg.data.image_size}px"
+    return root.resolve() / demo_cache_name(spec.benchmark, cfg.data.image_size)
 
 
 def trainer_overrides(spec: RunSpec, out: Path) -> tuple[str, ...]:

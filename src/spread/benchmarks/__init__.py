@@ -34,4 +34,26 @@ def get_benchmark(name: str, **kwargs) -> Benchmark:
     return getattr(module, factory)(name, **kwargs)
 
 
-__all__ = ["BENCHMARK_NAMES", "Benchmark", "TaskSpec", "get_benchmark"]
+def benchmark_version(name: str) -> str:
+    """The version a benchmark's recorded demos carry (its module's ``VERSION``; "" if none),
+    read without building the benchmark."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARK_NAMES)}")
+    module = importlib.import_module(_REGISTRY[name].split(":")[0])
+    return str(getattr(module, "VERSION", ""))
+
+
+def demo_cache_name(name: str, image_size: int) -> str:
+    """Folder name of the default demo cache: a new benchmark version never reads old demos."""
+    version = benchmark_version(name)
+    return f"{name}_{image_size}px" + (f"_v{version}" if version else "")
+
+
+__all__ = [
+    "BENCHMARK_NAMES",
+    "Benchmark",
+    "TaskSpec",
+    "benchmark_version",
+    "demo_cache_name",
+    "get_benchmark",
+]

@@ -40,6 +40,9 @@ class Benchmark(ABC):
     # how images are stored: "upright" (row 0 = top of the picture) or "flipped" (LIBERO's raw
     # render, row 0 = bottom). Datasets record it in their attributes.
     image_convention: str = "upright"
+    # bumped when a change makes recorded demonstrations stale (observation units, layouts):
+    # demo files record it and a mismatched file is never reused ("" = not versioned)
+    version: str = ""
 
     @property
     def n_tasks(self) -> int:

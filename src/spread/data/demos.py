@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
@@ -80,6 +81,27 @@ def run_expert_episode(bench, env, expert, task_index: int, attempt: int, seed: 
     return None
 
 
+def bench_version(bench) -> str:
+    return str(getattr(bench, "version", "") or "")
+
+
+def _discard_stale_partial(partial: Path, version: str) -> None:
+    """An unfinished recording made by another benchmark version must not be extended."""
+    if not partial.exists():
+        return
+    try:
+        with h5py.File(partial, "r") as handle:
+            recorded = str(handle["data"].attrs.get("benchmark_version", ""))
+    except (OSError, KeyError):
+        return  # unreadable: DemoWriter discards it with its own warning
+    if recorded != version:
+        warnings.warn(
+            f"discarding {partial}: recorded with benchmark version {recorded!r}, now {version!r}",
+            stacklevel=3,
+        )
+        partial.unlink()
+
+
 def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: int) -> str:
     """'done', 'extend' (valid, too few demos), or 'redo' (unreadable: re-record it)."""
     try:
@@ -91,11 +113,12 @@ def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: in
         info.attrs.get("benchmark"),
         info.attrs.get("task_name"),
         info.obs_shapes["agentview_rgb"][:2],
+        str(info.attrs.get("benchmark_version", "")),
     )
-    wanted = (bench.name, task.name, (image_size, image_size))
+    wanted = (bench.name, task.name, (image_size, image_size), bench_version(bench))
     if recorded != wanted:
         raise ValueError(
-            f"{path} holds (benchmark, task, image size) {recorded}, not {wanted}; "
+            f"{path} holds (benchmark, task, image size, benchmark version) {recorded}, not {wanted}; "
             "choose another output directory or delete the file"
         )
     return "done" if info.n_demos >= num_demos else "extend"
@@ -138,10 +161,12 @@ def record_task(
             language=task.language,
             image_convention=bench.image_convention,
             scripted=True,
+            benchmark_version=bench_version(bench),
             env_args={"env_kwargs": {"image_size": image_size}, "task_index": task_index, "seed": seed},
             resume=resume,
         )
 
+    _discard_stale_partial(partial_path(path), bench_version(bench))
     writer = open_writer(resume=True)
     shape = writer.obs_shapes().get("agentview_rgb", (image_size, image_size))[:2]
     if shape != (image_size, image_size):

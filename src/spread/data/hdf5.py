@@ -301,6 +301,7 @@ class DemoWriter:
         language: str,
         image_convention: str = "upright",
         scripted: bool = True,
+        benchmark_version: str = "",
         env_name: str | None = None,
         env_args: Mapping | None = None,
         problem_info: Mapping | None = None,
@@ -328,6 +329,7 @@ class DemoWriter:
         data.attrs["language"] = language
         data.attrs["image_convention"] = image_convention
         data.attrs["scripted"] = bool(scripted)
+        data.attrs["benchmark_version"] = str(benchmark_version)
         self._data = data
         self._file.flush()
 

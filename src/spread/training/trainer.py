@@ -125,9 +125,11 @@ def derived_seed(*parts: int) -> int:
 
 
 def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
+    from spread.benchmarks import demo_cache_name
+
     if cfg.data.demo_dir:
         return Path(cfg.data.demo_dir).expanduser()
-    return out.resolve().parent / "demos" / f"{cfg.benchmark}_{cfg.data.image_size}px"
+    return out.resolve().parent / "demos" / demo_cache_name(cfg.benchmark, cfg.data.image_size)
 
 
 # ----------------------------------------------------------------------------------- the trainer

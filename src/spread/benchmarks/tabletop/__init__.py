@@ -23,6 +23,8 @@ import numpy as np  # noqa: E402
 from spread.benchmarks.base import Benchmark, TaskSpec  # noqa: E402
 from spread.benchmarks.tabletop.tasks import SUITES, TaskDef  # noqa: E402
 
+# 2: joint/gripper states scaled to their limits; LIBERO-like small placement regions
+VERSION = "2"
 N_EVAL_INIT_STATES = 50
 BASE_SEED = 20260314
 # each (suite, task, split, index) gets its own seed sequence, so splits can never share a draw
@@ -36,6 +38,7 @@ class TabletopBenchmark(Benchmark):
     max_steps = 250  # 12.5 s at 20 Hz; the experts need 60-200 steps
     settle_steps = 0  # init states are already at rest: nothing to settle
     image_convention = "upright"
+    version = VERSION
 
     def __init__(self, name: str):
         if name not in SUITES:
@@ -135,4 +138,4 @@ def make_benchmark(name: str, **kwargs) -> TabletopBenchmark:
     return TabletopBenchmark(name)
 
 
-__all__ = ["N_EVAL_INIT_STATES", "TabletopBenchmark", "make_benchmark"]
+__all__ = ["N_EVAL_INIT_STATES", "VERSION", "TabletopBenchmark", "make_benchmark"]

@@ -101,8 +101,9 @@ class TabletopEnv(gym.Env):
             {
                 "agentview_rgb": image,
                 "eye_in_hand_rgb": image,
-                "joint_states": gym.spaces.Box(-np.inf, np.inf, (len(ARM_JOINTS),), np.float32),
-                "gripper_states": gym.spaces.Box(-0.01, FINGER_OPEN + 0.01, (2,), np.float32),  # soft limits
+                # joint positions scaled to their limits; finger travel as a fraction of fully open
+                "joint_states": gym.spaces.Box(-1.0, 1.0, (len(ARM_JOINTS),), np.float32),
+                "gripper_states": gym.spaces.Box(-0.25, 1.25, (2,), np.float32),  # soft limits
                 "ee_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
             }
         )
@@ -276,10 +277,20 @@ class TabletopEnv(gym.Env):
         return {
             "agentview_rgb": agent,
             "eye_in_hand_rgb": wrist,
-            "joint_states": self.data.qpos[self._arm_qadr].astype(np.float32),
-            "gripper_states": self.data.qpos[self._finger_qadr].astype(np.float32),
+            "joint_states": self.normalized_joints().astype(np.float32),
+            "gripper_states": (self.finger_pos / FINGER_OPEN).astype(np.float32),
             "ee_pos": self.ee_pos.astype(np.float32),
         }
+
+    def normalized_joints(self) -> np.ndarray:
+        """Arm joint positions mapped from their limits to [-1, 1].
+
+        Raw, they span a few centimetres (std 0.04-0.11 m over a demo set); a policy's MLP on
+        such inputs learnt no usable dependence on them (measured in docs/tabletop.md), so the
+        observation carries them scaled, as the gripper's finger travel is (0 closed, 1 open).
+        """
+        lo, hi = self._arm_range[:, 0], self._arm_range[:, 1]
+        return 2.0 * (self.data.qpos[self._arm_qadr] - lo) / (hi - lo) - 1.0
 
     def _ensure_renderer(self):
         if self._renderer is None:

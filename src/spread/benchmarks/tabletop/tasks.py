@@ -86,15 +86,30 @@ _OBJECT_POOL = (
 )
 
 
+# Like LIBERO's init regions, every body starts in a small region (a few centimetres) around a
+# fixed spot: with tens of demonstrations a policy learns the task, not the whole table (with
+# objects anywhere on a 26 x 25 cm area, 50 demos gave 0-1 / 10 closed-loop successes).
+_SLOT_JITTER = 0.015
+_YAW_JITTER = 0.3
+
+# four object spots on the left of the table; the basket on the right
+_OBJECT_SLOTS = ((-0.17, -0.07), (-0.17, 0.07), (-0.04, -0.07), (-0.04, 0.07))
+
+
+def _slot(x: float, y: float, j: float = _SLOT_JITTER, yaw: float = _YAW_JITTER) -> Placement:
+    return Placement((x - j, x + j), (y - j, y + j), (-yaw, yaw))
+
+
 def object_suite() -> list[TaskDef]:
     tasks = []
     n = len(_OBJECT_POOL)
     for k, (color, shape) in enumerate(_OBJECT_POOL):
-        # the target plus three fixed distractors per task (like LIBERO-Object's per-task scenes)
+        # the target plus three fixed distractors per task (like LIBERO-Object's per-task scenes);
+        # the target's spot rotates with the task, so no spot means "the one to pick"
         chosen = [_OBJECT_POOL[(k + d) % n] for d in (0, 3, 5, 7)]
         objects = tuple(_obj(c, s) for c, s in chosen)
-        placements = {o.name: Placement((-0.2, 0.06), (-0.13, 0.12), (-0.5, 0.5)) for o in objects}
-        placements["basket"] = Placement((0.14, 0.17), (-0.04, 0.04))
+        placements = {o.name: _slot(*_OBJECT_SLOTS[(j + k) % 4]) for j, o in enumerate(objects)}
+        placements["basket"] = _slot(0.155, 0.0, yaw=0.0)
         language = f"pick up the {color} {shape} and place it in the basket"
         tasks.append(
             TaskDef(
@@ -188,9 +203,12 @@ def goal_suite() -> list[TaskDef]:
         (BASKET, PLATE, ZONE, BUTTON),
         fixed_positions={"zone": (-0.16, -0.13), "button": (0.18, -0.12)},
     )
-    placements = {o.name: Placement((-0.1, 0.08), (-0.1, 0.04), (-0.4, 0.4)) for o in objects}
-    placements["basket"] = Placement((-0.18, -0.15), (0.09, 0.12))
-    placements["plate"] = Placement((0.13, 0.16), (0.08, 0.11))
+    # each object near its own spot, chosen so that neither push line (red and green to the zone,
+    # front left) passes another object; basket and plate at the back corners
+    spots = {"red_cube": (-0.04, -0.005), "blue_cube": (0.01, 0.065), "green_cylinder": (0.04, -0.08)}
+    placements = {o.name: _slot(*spots[o.name]) for o in objects}
+    placements["basket"] = Placement((-0.2, -0.17), (0.12, 0.15))
+    placements["plate"] = Placement((0.14, 0.17), (0.11, 0.14))
     return [TaskDef(_name(lang), lang, scene, placements, goal) for lang, goal in _GOALS]
 
 
