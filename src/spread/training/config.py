@@ -98,6 +98,9 @@ class EvalConfig:
 class PolicySection:
     size: str = "paper"  # "paper" | "small" | "tiny" (PolicyConfig presets)
     text_encoder: str = "minilm"
+    # evaluation actions: "full" samples the GMM as LIBERO does; "low" samples its modes with a
+    # fixed small std (robomimic's low-noise evaluation)
+    eval_noise: str = "full"
 
 
 @dataclass
@@ -178,15 +181,18 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
     if preset == "paper":
         return cfg  # the dataclass defaults are LIBERO's / the paper's
     if preset == "quick":
-        cfg.data.n_demos = 20
-        cfg.data.image_size = 64
+        # Sized from closed-loop probes on the tabletop suites (docs/training.md, "quick"):
+        # ~3000 steps of batch 32 per task at 32 px / L = 4 reach 0.8-0.9 success on a fresh
+        # task; 50 demos = 25 full passes of ~117 steps. 64 px costs 3x per step for no gain there.
+        cfg.data.image_size = 32
+        cfg.data.seq_len = 4
         cfg.policy.size = "small"
         cfg.algo.rank = 24
         cfg.algo.n_memories = 200
-        cfg.train.n_epochs = 10
-        cfg.train.lr = 3e-4
-        cfg.train.lr_min = 3e-5
-        cfg.train.max_steps_per_epoch = 40
+        cfg.train.n_epochs = 25
+        cfg.train.lr = 1e-3
+        cfg.train.lr_min = 1e-4
+        cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
         cfg.algo.post_prune_epochs = 3
         cfg.eval.every = 5
         cfg.eval.n_episodes = 10
@@ -335,6 +341,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_choice("algo.distill_kind", cfg.algo.distill_kind, ("subspace", "l2"))
     _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
     _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
+    _check_choice("policy.eval_noise", cfg.policy.eval_noise, ("full", "low"))
     _check_choice("protocol.name", cfg.protocol.name, PROTOCOL_NAMES)
     _check_choice("device.amp", cfg.device.amp, ("auto", "bf16", "off"))
     if not (cfg.device.device in ("auto", "cpu", "cuda") or cfg.device.device.startswith("cuda:")):

@@ -82,7 +82,12 @@ def build_policy_config(cfg: RunConfig, joint_dim: int, gripper_dim: int, text_d
 
     preset = {"paper": PolicyConfig.paper, "small": PolicyConfig.small, "tiny": PolicyConfig.tiny}
     return preset[cfg.policy.size](
-        joint_dim, gripper_dim, text_dim, image_size=cfg.data.image_size, seq_len=cfg.data.seq_len
+        joint_dim,
+        gripper_dim,
+        text_dim,
+        image_size=cfg.data.image_size,
+        seq_len=cfg.data.seq_len,
+        eval_noise=cfg.policy.eval_noise,
     )
 
 
