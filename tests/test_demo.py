@@ -52,3 +52,16 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
 def test_demo_refuses_a_benchmark_without_scripted_demos(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--benchmark", "libero_object", "--out", str(tmp_path)]) == 2
     assert "not an embedded benchmark" in capsys.readouterr().err
+
+
+def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
+    import spread.demo as demo
+
+    assert 0.0 <= demo.busy_cores(0.05) <= (os.cpu_count() or 1) + 1e-9
+    monkeypatch.setattr(demo.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(demo, "busy_cores", lambda: 0.1)
+    assert demo.training_threads() == 2
+    monkeypatch.setattr(demo, "busy_cores", lambda: 1.2)
+    assert demo.training_threads() == 1
+    monkeypatch.setattr(demo, "busy_cores", lambda: 7.0)
+    assert demo.training_threads() == 1  # never fewer than one

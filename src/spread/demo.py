@@ -18,18 +18,23 @@ DEMO_BENCHMARK = "tabletop_object"
 DEMO_ALGOS = ("sequential", "er", "spread")
 
 # The budget: the whole demo must finish within 15 minutes on a 2-core CPU machine. The `quick`
-# preset alone does not: its 64x64 training steps (0.42 CPU-s at batch 32, 0.82 at batch 64 with
-# replay, one thread) and its 15 evaluations of 10 episodes per run add up to about an hour for
-# the three methods. The demo keeps the quick schedule's shape (3 tasks, 20 demos per task, the
-# small policy, 10 epochs, evaluation every 5 epochs) and cuts its costs: 32x32 images (a step
-# costs a third: 0.14 / 0.28 CPU-s), 30 steps per epoch instead of 40, 5 evaluation episodes
-# instead of 10. Estimate for an idle 2-core machine: about 8 min of training, 5 min of
-# evaluation, 1 min of demo recording. Measured on the shared machine (load 4-8): Sequential took
-# 368 s, but learned nothing at this budget (all success rates 0; see docs/report.md), so these
-# cuts are to be revisited with the trainer's schedule. `smoke` is the seconds-long test setting.
+# preset alone does not (3 tasks x 15 epochs, ~50 min for the three methods). The demo keeps its
+# model, data and learning rate (small policy, 32 px, L = 4, 50 demos, lr 3e-3) and learns 2
+# tasks for 10 full passes (~1170 steps) each, evaluating at epoch 0 and at the end on 5
+# episodes. Measured on the 2-core machine: a step costs 0.07 s at batch 32 and 0.105 s at 64
+# (replay doubles the batch) with 2 threads, SPREAD's teacher adds ~35 %: ~10 min of training
+# for the three methods; an offline probe of this schedule reached 5/10 on tabletop_object task 0
+# (docs/training.md). `smoke` is the seconds-long test setting.
 DEMO_BUDGET_MINUTES = 15
 DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
-    "quick": ("data.image_size=32", "eval.n_episodes=5", "train.max_steps_per_epoch=30"),
+    "quick": (
+        "protocol.n_tasks=2",
+        "train.n_epochs=10",
+        "eval.every=10",
+        "eval.n_episodes=5",
+        "eval.n_envs=5",
+        "eval.heldout_episodes=5",
+    ),
     "smoke": (),
 }
 
@@ -115,10 +120,35 @@ def training_threads() -> int:
 
     torch's default (one per core) collapses on a busy machine: at load average ~10 on 2 cores a
     training step took 6.0 s with 2 threads and 0.7 s with 1 (threads spin-wait for each other).
+    "Busy" is measured now (CPU time over half a second), not by the load average, which still
+    counts the `pip install` that README's command ran just before.
     """
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    busy = busy_cores()
     return max(1, min(cores, round(cores - busy)))
+
+
+def busy_cores(interval: float = 0.5) -> float:
+    """How many cores other processes keep busy, from two reads of /proc/stat (Linux); else the
+    1-minute load average."""
+
+    def read() -> tuple[int, int] | None:
+        try:
+            with open("/proc/stat") as f:
+                fields = [int(v) for v in f.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        return sum(fields), idle
+
+    first = read()
+    if first is None:
+        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    time.sleep(interval)
+    second = read()
+    total, idle = second[0] - first[0], second[1] - first[1]
+    n_cpus = os.cpu_count() or 1
+    return n_cpus * (total - idle) / total if total > 0 else 0.0
 
 
 def _log(start: float):
