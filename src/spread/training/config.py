@@ -193,6 +193,9 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.train.lr = 3e-3
         cfg.train.lr_min = 3e-4
         cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
+        # sample the GMM's modes with a small fixed std when acting (robomimic's low-noise
+        # evaluation): Sequential's fresh-task success 0.87 against 0.60 with full sampling
+        cfg.policy.eval_noise = "low"
         cfg.algo.post_prune_epochs = 3
         cfg.eval.every = 5
         cfg.eval.n_episodes = 10
