@@ -50,6 +50,7 @@ def test_overrides_are_parsed_to_the_field_type():
         ("algo.memory_selection=random", "choose from uniform, first"),
         ("algo.distill_kind=cosine", "choose from subspace, l2"),
         ("eval.model_selection=test", "choose from official, heldout"),
+        ("policy.eval_noise=none", "policy.eval_noise='none' is not valid; choose from full, low"),
         ("train.batch_size=0", r"train.batch_size=0 is out of range; valid range \[1"),
         ("algo.prune_fraction=1.0", r"valid range \(0, 1\)"),
         ("protocol.n_pretrain=3", "pretrain-then-sequential"),

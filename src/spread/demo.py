@@ -142,10 +142,11 @@ def busy_cores(interval: float = 0.5) -> float:
         return sum(fields), idle
 
     first = read()
-    if first is None:
+    if first is not None:
+        time.sleep(interval)
+    second = read() if first is not None else None
+    if second is None:
         return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    time.sleep(interval)
-    second = read()
     total, idle = second[0] - first[0], second[1] - first[1]
     n_cpus = os.cpu_count() or 1
     return n_cpus * (total - idle) / total if total > 0 else 0.0

@@ -81,10 +81,6 @@ def run_expert_episode(bench, env, expert, task_index: int, attempt: int, seed: 
     return None
 
 
-def bench_version(bench) -> str:
-    return str(getattr(bench, "version", "") or "")
-
-
 def _discard_stale_partial(partial: Path, version: str) -> None:
     """An unfinished recording made by another benchmark version must not be extended."""
     if not partial.exists():
@@ -115,7 +111,7 @@ def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: in
         info.obs_shapes["agentview_rgb"][:2],
         str(info.attrs.get("benchmark_version", "")),
     )
-    wanted = (bench.name, task.name, (image_size, image_size), bench_version(bench))
+    wanted = (bench.name, task.name, (image_size, image_size), bench.version)
     if recorded != wanted:
         raise ValueError(
             f"{path} holds (benchmark, task, image size, benchmark version) {recorded}, not {wanted}; "
@@ -161,12 +157,12 @@ def record_task(
             language=task.language,
             image_convention=bench.image_convention,
             scripted=True,
-            benchmark_version=bench_version(bench),
+            benchmark_version=bench.version,
             env_args={"env_kwargs": {"image_size": image_size}, "task_index": task_index, "seed": seed},
             resume=resume,
         )
 
-    _discard_stale_partial(partial_path(path), bench_version(bench))
+    _discard_stale_partial(partial_path(path), bench.version)
     writer = open_writer(resume=True)
     shape = writer.obs_shapes().get("agentview_rgb", (image_size, image_size))[:2]
     if shape != (image_size, image_size):
