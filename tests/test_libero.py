@@ -341,6 +341,33 @@ def test_expert_solves_a_task_and_demo_round_trips(object_env, object_bench, tmp
         read_task_demos(broken)
 
 
+@pytest.mark.parametrize("task", [0, 7], ids=["open_drawer", "turn_on_stove"])
+def test_goal_experts_move_fixtures(task):
+    """LIBERO-GOAL's articulated goals: open the middle drawer (a slide), turn on the stove (a knob)."""
+    from spread.benchmarks import get_benchmark
+    from spread.benchmarks.libero.expert_rates import run_episode
+
+    bench = get_benchmark("libero_goal")
+    env = bench.make_env(task, cameras=False)
+    try:
+        expert = bench.expert(task)
+        success, steps = run_episode(env, expert, 0, bench.settle_steps, 300)
+        assert success, f"scripted expert failed on libero_goal task {task}, init state 0"
+        assert expert.phase == "move" and expert.retries == 0
+    finally:
+        env.close()
+
+
+def test_unsupported_goals_are_named():
+    from spread.benchmarks import get_benchmark
+    from spread.benchmarks.libero.experts import UnsupportedTask, make_expert, parse_goal
+
+    libero_10 = get_benchmark("libero_10")
+    multi = next(k for k in range(libero_10.n_tasks) if len(parse_goal(libero_10.bddl_file(k))) > 1)
+    with pytest.raises(UnsupportedTask, match="single-predicate"):
+        make_expert(libero_10.bddl_file(multi))
+
+
 def test_demo_init_states_are_apart_from_official(object_bench, object_env):
     states = object_bench.demo_init_states(0, 2)
     official = object_bench.init_states(0)

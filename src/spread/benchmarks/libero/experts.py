@@ -8,11 +8,17 @@ The task's goal comes from its BDDL file (LIBERO's own parser). Supported goals:
   plates by the rim, at the rim point with most room for the hand. A grasp that did not lift the
   object is retried (off-centre, the next-best rim point).
 
-Not supported (``UnsupportedTask``): ``Turnon`` (stove knob), ``Open`` / ``Close`` (drawers,
-microwave) and multi-predicate goals.
+* ``(Open region)`` of a sliding drawer: grasp the handle from the front (gripper horizontal,
+  fingers closing vertically across the handle bar) and pull along the drawer's slide axis.
+* ``(Turnon obj)`` of a knob (the stove): grasp the knob's bar over its hinge, fingers across the
+  bar, and turn the wrist about the hinge axis.
+
+Not supported (``UnsupportedTask``): ``Close``, ``Turnoff``, hinged doors (microwave) and
+multi-predicate goals.
 
 Translation commands are ``clip(10 (target - eef), -1, 1)`` in OSC_POSE's delta units; rotation
-commands drive the gripper to point down with the wanted yaw.
+commands drive the gripper to the wanted orientation (pointing down with a yaw, or the drawer
+expert's horizontal grasp).
 """
 
 from __future__ import annotations
@@ -46,6 +52,10 @@ def make_expert(bddl_file):
     predicate = [word.lower() for word in goal[0]]
     if predicate[0] in ("in", "on") and len(predicate) == 3:
         return PickPlaceExpert(predicate[1], predicate[2], predicate[0])
+    if predicate[0] == "open" and len(predicate) == 2:
+        return OpenDrawerExpert(predicate[1])
+    if predicate[0] == "turnon" and len(predicate) == 2:
+        return TurnOnExpert(predicate[1])
     raise UnsupportedTask(f"{bddl_file}: no scripted expert for goal {goal[0]}")
 
 
@@ -124,14 +134,22 @@ class _Arm:
         return float(np.arctan2(axis[1], axis[0]))
 
     def action(self, target: np.ndarray, yaw: float, gripper: float) -> np.ndarray:
+        """Move to ``target`` pointing straight down, the fingers closing along ``yaw``."""
+        finger_line = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        return self.pose_action(target, gripper_frame(finger_line, np.array([0.0, 0.0, -1.0])), gripper)
+
+    def pose_action(self, target: np.ndarray, wanted: np.ndarray, gripper: float) -> np.ndarray:
+        """Move to ``target`` with the gripper frame ``wanted`` (3 x 3, columns x, y, z)."""
         translation = np.clip(POSITION_GAIN * (target - self.position), -1.0, 1.0)
-        # wanted frame: fingers along `yaw`, approach axis straight down
-        x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        z_axis = np.array([0.0, 0.0, -1.0])
-        wanted = np.stack([x_axis, np.cross(z_axis, x_axis), z_axis], axis=1)
         error = Rotation.from_matrix(wanted @ self.rotation.T).as_rotvec()
         rotation = np.clip(ROTATION_GAIN * error, -1.0, 1.0)
         return np.concatenate([translation, rotation, [gripper]])
+
+
+def gripper_frame(finger_line: np.ndarray, approach: np.ndarray) -> np.ndarray:
+    """The gripper frame whose x axis is the line the fingers close along and z axis points
+    from the wrist to the fingertips (orthogonal unit vectors)."""
+    return np.stack([finger_line, np.cross(approach, finger_line), approach], axis=1)
 
 
 class PickPlaceExpert:
@@ -300,3 +318,172 @@ class PickPlaceExpert:
             return arm.action(eef, self.yaw, OPEN)
         # retreat: move up and wait for the object to settle
         return arm.action(eef + [0.0, 0.0, 0.05], self.yaw, OPEN)
+
+
+# ------------------------------------------------------------------------------------ articulated
+def _articulation_sign(obj, on_key: str, off_key: str) -> float:
+    """+1 if the joint value grows from the `off` range to the `on` range (e.g. open, turned on)."""
+    ranges = obj.object_properties["articulation"]
+    return 1.0 if np.mean(ranges[on_key]) > np.mean(ranges[off_key]) else -1.0
+
+
+def _collision_geoms(model, body_id: int) -> list[int]:
+    return [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == body_id and (model.geom_contype[g] or model.geom_conaffinity[g])
+    ]
+
+
+class _JointExpert:
+    """Shared parts of the experts that move one joint of a fixture (a drawer, a knob)."""
+
+    CLOSE_STEPS = 12
+    STALL_STEPS = 15  # this long without the joint moving: the grasp slipped, grasp again
+    MAX_RETRIES = 2
+
+    def _bind(self, env, joint: str) -> None:
+        model = env.sim.model._model
+        self.arm = _Arm(env)
+        self._data = env.sim.data._data
+        self.joint = model.joint(joint).id
+        self.qpos_address = model.jnt_qposadr[self.joint]
+        self.body = model.jnt_bodyid[self.joint]
+        self.geoms = _collision_geoms(model, self.body)
+        self._model = model
+        self.phase, self.phase_steps, self.retries = "approach", 0, 0
+
+    @property
+    def joint_value(self) -> float:
+        return float(self._data.qpos[self.qpos_address])
+
+    def _next(self, phase: str) -> None:
+        self.phase, self.phase_steps = phase, 0
+        if phase == "move":
+            self.move_start = self.joint_value
+
+    def _stalled(self) -> bool:
+        """True (and the next grasp is queued) when the joint has not moved since the grasp."""
+        if self.phase_steps < self.STALL_STEPS or abs(self.joint_value - self.move_start) > 0.01:
+            return False
+        self.retries += 1
+        self._next("approach" if self.retries <= self.MAX_RETRIES else "give_up")
+        return True
+
+
+class OpenDrawerExpert(_JointExpert):
+    """Open the sliding drawer that holds ``region`` (e.g. ``wooden_cabinet_1_middle_region``).
+
+    The gripper comes level with the handle from the front, pointing into the cabinet with the
+    fingers closing vertically across the handle bar, closes, and pulls along the slide axis.
+    (From above, the handle of the drawer over it and the cabinet's front are in the hand's way.)
+    """
+
+    STANDOFF = 0.08  # in front of the handle before moving in
+
+    def __init__(self, region: str):
+        self.region = region
+
+    def reset(self, env, rng: np.random.Generator | None = None) -> None:
+        robosuite_env = env.robosuite_env
+        site = robosuite_env.object_sites_dict.get(self.region)
+        joints = getattr(site, "joints", None) if site is not None else None
+        if not joints:
+            raise UnsupportedTask(f"{self.region!r} is not a region of an articulated fixture in this scene")
+        self._bind(env, joints[0])
+        if self._model.jnt_type[self.joint] != 2:  # mjJNT_SLIDE
+            raise UnsupportedTask(f"{self.region!r} opens about a hinge; the expert opens sliding drawers")
+        owner = robosuite_env.get_object(site.parent_name)
+        sign = _articulation_sign(owner, "default_open_ranges", "default_close_ranges")
+        self.outwards = sign * self._data.xaxis[self.joint].copy()  # the way the drawer slides open
+        # the handle: the drawer's collision geom furthest out along the slide
+        anchor = self._data.xanchor[self.joint]
+        handle = max(self.geoms, key=lambda g: (self._data.geom_xpos[g] - anchor) @ self.outwards)
+        self.handle_geom = handle
+        self.frame = gripper_frame(np.array([0.0, 0.0, 1.0]), -self.outwards)
+
+    def act(self, obs, env) -> np.ndarray:
+        self.phase_steps += 1
+        arm, handle = self.arm, self._data.geom_xpos[self.handle_geom].copy()
+        if self.phase == "approach":
+            target = handle + self.STANDOFF * self.outwards
+            if np.linalg.norm(target - arm.position) < 0.01 or self.phase_steps > 120:
+                self._next("reach")
+            return arm.pose_action(target, self.frame, OPEN)
+        if self.phase == "reach":
+            if np.linalg.norm(handle - arm.position) < 0.006 or self.phase_steps > 40:
+                self._next("close")
+            return arm.pose_action(handle, self.frame, OPEN)
+        if self.phase == "close":
+            if self.phase_steps >= self.CLOSE_STEPS:
+                self._next("move")
+            return arm.pose_action(arm.position, self.frame, CLOSE)
+        if self.phase == "move" and not self._stalled():
+            return arm.pose_action(arm.position + 0.05 * self.outwards, self.frame, CLOSE)
+        return arm.pose_action(arm.position, self.frame, OPEN)  # give up, or let go to grasp again
+
+
+class TurnOnExpert(_JointExpert):
+    """Turn on ``obj`` by its knob (LIBERO's stove): grasp the knob's bar over its hinge, the
+    fingers across the bar, and turn the wrist about the hinge by ``TURN`` radians."""
+
+    TURN = 1.0  # LIBERO's stove counts as on from 0.5 rad
+    GRASP_DEPTH = 0.012  # fingertips this far below the top of the bar
+
+    def __init__(self, obj: str):
+        self.obj = obj
+
+    def reset(self, env, rng: np.random.Generator | None = None) -> None:
+        robosuite_env = env.robosuite_env
+        try:
+            owner = robosuite_env.get_object(self.obj)
+        except KeyError:
+            owner = None
+        hinges = [
+            j for j in getattr(owner, "joints", []) if env.sim.model._model.joint(j).type[0] == 3
+        ]  # mjJNT_HINGE
+        if owner is None or not hinges:
+            raise UnsupportedTask(f"{self.obj!r} has no knob (hinge joint) in this scene")
+        self._bind(env, hinges[0])
+        data, axis = self._data, self._data.xaxis[self.joint]
+        if abs(axis[2]) < 0.9:
+            raise UnsupportedTask(f"{self.obj!r}: the expert turns knobs on a vertical hinge")
+        # joint value up = counter-clockwise about the hinge axis
+        sign = _articulation_sign(owner, "default_turnon_ranges", "default_turnoff_ranges")
+        self.turn = sign * np.sign(axis[2]) * self.TURN
+        # the bar: the knob's geoms that rise clear of its dial; its long axis from a 2-D PCA
+        anchor = data.xanchor[self.joint].copy()
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+        corners = [
+            data.geom_xpos[g] + (signs * self._model.geom_size[g]) @ data.geom_xmat[g].reshape(3, 3).T
+            for g in self.geoms
+        ]
+        tall = [c for c in corners if c[:, 2].max() > anchor[2] + 0.03] or corners
+        points = np.concatenate(tall)
+        flat = points[:, :2] - points[:, :2].mean(axis=0)
+        major = np.linalg.eigh(flat.T @ flat)[1][:, 1]
+        across = np.arctan2(major[1], major[0]) + np.pi / 2
+        self.start_yaw = self.arm.finger_yaw + _wrap_half_turn(across - self.arm.finger_yaw)
+        self.grasp = np.array([anchor[0], anchor[1], points[:, 2].max() - self.GRASP_DEPTH])
+
+    def act(self, obs, env) -> np.ndarray:
+        self.phase_steps += 1
+        arm = self.arm
+        if self.phase == "approach":
+            above = self.grasp + [0.0, 0.0, 0.08]
+            aligned = abs(_wrap_half_turn(self.start_yaw - arm.finger_yaw)) < 0.05
+            if (np.linalg.norm(above - arm.position) < 0.01 and aligned) or self.phase_steps > 80:
+                self._next("descend")
+            return arm.action(above, self.start_yaw, OPEN)
+        if self.phase == "descend":
+            if np.linalg.norm(self.grasp - arm.position) < 0.006 or self.phase_steps > 40:
+                self._next("close")
+            return arm.action(self.grasp, self.start_yaw, OPEN)
+        if self.phase == "close":
+            if self.phase_steps >= self.CLOSE_STEPS:
+                self._next("move")
+            return arm.action(self.grasp, self.start_yaw, CLOSE)
+        if self.phase == "move" and not self._stalled():
+            turned = np.sign(self.turn) * min(abs(self.turn), 0.04 * self.phase_steps)
+            return arm.action(self.grasp, self.start_yaw + turned, CLOSE)
+        return arm.action(arm.position + [0.0, 0.0, 0.03], arm.finger_yaw, OPEN)
