@@ -161,6 +161,28 @@ def test_env_of_each_suite_resets_and_steps(suite):
         env.close()
 
 
+def test_fixture_placement_follows_the_reset_seed():
+    """Init states do not hold fixture poses (LIBERO re-samples the stove's at every reset):
+    the same reset seed gives the same scene, another seed moves the stove within its region."""
+    from spread.benchmarks import get_benchmark
+
+    bench = get_benchmark("libero_goal")
+    env = bench.make_env(7, cameras=False)
+    try:
+        stove = env.sim.model._model.body("flat_stove_1_main").id
+
+        def scene(seed):
+            env.reset(seed=seed, options={"init_state": 0})
+            np.testing.assert_array_equal(env.get_state(), bench.init_states(7)[0])
+            return env.sim.data._data.xpos.copy()
+
+        first, again, other = scene(3), scene(3), scene(4)
+        np.testing.assert_array_equal(first, again)
+        assert 1e-4 < np.abs(first[stove] - other[stove]).max() < 0.05
+    finally:
+        env.close()
+
+
 def test_object_env_contract_and_bad_input(object_env, object_bench):
     obs, info = object_env.reset(options={"init_state": 0})
     _check_obs(obs, OBJECT_IMAGE)

@@ -9,6 +9,8 @@ an optional fast-render mode whose results are marked ``official = False``.
 
 from __future__ import annotations
 
+import contextlib
+
 import gymnasium as gym
 import numpy as np
 
@@ -194,7 +196,11 @@ class LiberoEnv(gym.Env):
                 n_init = len(self._init_states)
                 raise ValueError(f"init_state must be an integer in [0, {n_init}); got {index!r}")
             state = self._init_states[int(index)]
-        self.libero.reset()
+        # LIBERO's init states do not hold the fixtures' poses (cabinet, stove, rack: model
+        # constants that every reset re-samples within their regions); drawing that placement
+        # from this env's generator makes an episode reproducible from its seed
+        with _numpy_global_seed(int(self.np_random.integers(2**31))):
+            self.libero.reset()
         self._ensure_render_mode()
         self._make_current()
         raw = self.libero.set_init_state(state)
@@ -249,19 +255,27 @@ class LiberoEnv(gym.Env):
         official evaluation states): a soft reset re-samples every object's placement."""
         if n <= 0:
             raise ValueError(f"n must be positive; got {n}")
-        state = np.random.get_state()
-        np.random.seed(seed)  # robosuite's placement samplers draw from numpy's global generator
-        try:
-            states = []
+        states = []
+        with _numpy_global_seed(seed):
             for _ in range(n):
                 self.libero.env.hard_reset = False
                 self.libero.reset()
                 states.append(self.get_state())
-        finally:
-            np.random.set_state(state)
         return np.stack(states)
 
     def close(self):
         if getattr(self, "libero", None) is not None:
             self.libero.close()
             self.libero = None
+
+
+@contextlib.contextmanager
+def _numpy_global_seed(seed: int):
+    """Seed numpy's global generator (robosuite's placement samplers draw from it) for a block,
+    then give the caller's generator state back."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)

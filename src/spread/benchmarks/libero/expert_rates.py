@@ -19,8 +19,9 @@ from spread.benchmarks.libero.experts import UnsupportedTask
 
 
 def run_episode(env, expert, init_state: int, settle_steps: int, max_steps: int) -> tuple[bool, int]:
-    """One episode as LIBERO evaluates: reset, settle with zero actions, act until success."""
-    obs, info = env.reset(options={"init_state": init_state})
+    """One episode as LIBERO evaluates: reset, settle with zero actions, act until success.
+    The reset seed (the init state's index) fixes the fixtures' placement, so a rate reruns exactly."""
+    obs, info = env.reset(seed=init_state, options={"init_state": init_state})
     for _ in range(settle_steps):
         obs, *_ = env.step(np.zeros(7))
     expert.reset(env, np.random.default_rng(init_state))
