@@ -104,6 +104,10 @@ def _xy_distance(points: np.ndarray, box: Box) -> float:
     return float(np.sqrt((gap**2).sum(axis=1)).min())
 
 
+def _bearing(vector: np.ndarray) -> float:
+    return float(np.arctan2(vector[1], vector[0]))
+
+
 def _wrap_half_turn(angle: float) -> float:
     """Angle difference for a two-finger gripper (symmetric under a half turn): in [-pi/2, pi/2)."""
     return (angle + np.pi / 2) % np.pi - np.pi / 2
@@ -118,6 +122,9 @@ class _Arm:
         self.eef_site = robot.eef_site_id
         model = self.sim.model
         self.fingers = (model.body_name2id("gripper0_leftfinger"), model.body_name2id("gripper0_rightfinger"))
+        self.base = model.body_name2id(robot.robot_model.root_body)
+        self.wrist = model.joint_name2id(robot.robot_model.joints[-1])  # turns the hand about its axis
+        self.wrist_range = np.array(model.jnt_range[self.wrist])
 
     @property
     def position(self) -> np.ndarray:
@@ -132,6 +139,29 @@ class _Arm:
         """Yaw of the line the fingers close along (the gripper frame's x axis)."""
         axis = self.rotation[:, 0]
         return float(np.arctan2(axis[1], axis[0]))
+
+    WRIST_MARGIN = 0.4  # rad kept from the wrist joint's limits
+
+    def yaw_for(self, yaw: float, *targets_xy: np.ndarray) -> float:
+        """Of the finger yaws equivalent to ``yaw`` (a half turn apart), the one nearest the current
+        that leaves the wrist joint clear of its limits over every one of ``targets_xy``.
+
+        Holding a world yaw while the arm swings towards a target turns the wrist by the swing;
+        near a limit the wrist stops and the controller drags the hand away from its target.
+        """
+        data = self.sim.data
+        near = self.finger_yaw + _wrap_half_turn(yaw - self.finger_yaw)
+        base = data.body_xpos[self.base][:2]
+        here = _bearing(self.position[:2] - base)
+        swings = [(_bearing(np.asarray(xy) - base) - here + np.pi) % (2 * np.pi) - np.pi for xy in targets_xy]
+        axis_z = data.xaxis[self.wrist][2]  # about -z when the hand points down
+        wrist = data.qpos[self.sim.model.jnt_qposadr[self.wrist]]
+        low, high = self.wrist_range + [self.WRIST_MARGIN, -self.WRIST_MARGIN]
+        for candidate in sorted((near, near - np.pi, near + np.pi), key=lambda c: abs(c - self.finger_yaw)):
+            predicted = [wrist + (candidate - self.finger_yaw - swing) / axis_z for swing in swings]
+            if low <= min(predicted) and max(predicted) <= high:
+                return candidate
+        return near
 
     def action(self, target: np.ndarray, yaw: float, gripper: float) -> np.ndarray:
         """Move to ``target`` pointing straight down, the fingers closing along ``yaw``."""
@@ -176,6 +206,7 @@ class PickPlaceExpert:
         self.retries = 0
         self._env = env
         self._rim_candidates = None
+        self._yaw_attempt = None
         self.grasp_offset = None  # eef - object centre, frozen at the grasp
         self.yaw = self.start_yaw = self.arm.finger_yaw
         self.carry_z = None
@@ -211,9 +242,7 @@ class PickPlaceExpert:
             side = 1.0 if self.retries == 1 else -1.0
             centre = centre + side * 0.02 * np.array([np.cos(major), np.sin(major)])
         yaw = box.minor_axis_yaw if box.elongation > 1.25 else self.arm.finger_yaw
-        # turn the shortest way to an equivalent finger line
-        yaw = self.arm.finger_yaw + _wrap_half_turn(yaw - self.arm.finger_yaw)
-        return np.array([centre[0], centre[1], z]), yaw
+        return np.array([centre[0], centre[1], z]), self._finger_yaw(yaw, centre)
 
     def _rim_grasp(self, box: Box) -> tuple[np.ndarray, float]:
         """Pinch the rim where the hand has most room: the hand spans ~10 cm outwards along the
@@ -235,8 +264,18 @@ class PickPlaceExpert:
             self._rim_candidates = [angle for *_, angle in sorted(scored)]
         angle = self._rim_candidates[min(self.retries, len(self._rim_candidates) - 1)]
         point = box.center[:2] + (radius - 0.012) * np.array([np.cos(angle), np.sin(angle)])
-        yaw = self.arm.finger_yaw + _wrap_half_turn(angle - self.arm.finger_yaw)
-        return np.array([point[0], point[1], z]), yaw
+        return np.array([point[0], point[1], z]), self._finger_yaw(angle, point)
+
+    def _finger_yaw(self, line_yaw: float, target_xy: np.ndarray) -> float:
+        """The yaw that puts the fingers on ``line_yaw``: chosen once per grasp attempt (the
+        equivalent the wrist can reach), then following the line's small changes."""
+        if self._yaw_attempt != self.retries:
+            place_xy = self._target_point_and_top(self._env)[0][:2]
+            self._yaw_attempt, self._attempt_yaw = (
+                self.retries,
+                self.arm.yaw_for(line_yaw, target_xy, place_xy),
+            )
+        return self._attempt_yaw + _wrap_half_turn(line_yaw - self._attempt_yaw)
 
     def _obstacles(self, grasp_z: float) -> list[Box]:
         robosuite_env = self._env.robosuite_env
