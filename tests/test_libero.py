@@ -163,24 +163,28 @@ def test_env_of_each_suite_resets_and_steps(suite):
 
 def test_fixture_placement_follows_the_reset_seed():
     """Init states do not hold fixture poses (LIBERO re-samples the stove's at every reset):
-    the same reset seed gives the same scene, another seed moves the stove within its region."""
+    the same reset seed gives the same scene, also through a hard reset; another seed moves the
+    stove within its region."""
     from spread.benchmarks import get_benchmark
 
     bench = get_benchmark("libero_goal")
     env = bench.make_env(7, cameras=False)
+    hard = bench.make_env(7, cameras=False, fast_reset=False)
     try:
         stove = env.sim.model._model.body("flat_stove_1_main").id
 
-        def scene(seed):
-            env.reset(seed=seed, options={"init_state": 0})
-            np.testing.assert_array_equal(env.get_state(), bench.init_states(7)[0])
-            return env.sim.data._data.xpos.copy()
+        def scene(seed, which=env):
+            which.reset(seed=seed, options={"init_state": 0})
+            np.testing.assert_array_equal(which.get_state(), bench.init_states(7)[0])
+            return which.sim.data._data.xpos.copy()
 
         first, again, other = scene(3), scene(3), scene(4)
         np.testing.assert_array_equal(first, again)
+        np.testing.assert_array_equal(first, scene(3, hard))
         assert 1e-4 < np.abs(first[stove] - other[stove]).max() < 0.05
     finally:
         env.close()
+        hard.close()
 
 
 def test_object_env_contract_and_bad_input(object_env, object_bench):
