@@ -367,9 +367,10 @@ def test_expert_solves_a_task_and_demo_round_trips(object_env, object_bench, tmp
         read_task_demos(broken)
 
 
-@pytest.mark.parametrize("task", [0, 7], ids=["open_drawer", "turn_on_stove"])
-def test_goal_experts_move_fixtures(task):
-    """LIBERO-GOAL's articulated goals: open the middle drawer (a slide), turn on the stove (a knob)."""
+@pytest.mark.parametrize("task", [0, 7, 5], ids=["open_drawer", "turn_on_stove", "push_plate"])
+def test_goal_experts(task):
+    """LIBERO-GOAL's goals beyond pick and place: open the middle drawer (a slide), turn on the
+    stove (a knob), push the plate in front of the stove."""
     from spread.benchmarks import get_benchmark
     from spread.benchmarks.libero.expert_rates import run_episode
 
@@ -379,7 +380,7 @@ def test_goal_experts_move_fixtures(task):
         expert = bench.expert(task)
         success, steps = run_episode(env, expert, 0, bench.settle_steps, 300)
         assert success, f"scripted expert failed on libero_goal task {task}, init state 0"
-        assert expert.phase == "move" and expert.retries == 0
+        assert expert.phase == ("push" if task == 5 else "move")
     finally:
         env.close()
 

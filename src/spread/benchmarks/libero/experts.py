@@ -32,6 +32,7 @@ OPEN, CLOSE = -1.0, 1.0
 POSITION_GAIN = 10.0
 ROTATION_GAIN = 2.0
 RIM_GRASPED = ("bowl", "ramekin", "plate")  # concave: pinch the rim, not the middle
+PUSHED = ("plate",)  # flat and wide: its rim is too low to pinch reliably; slide it
 
 
 class UnsupportedTask(ValueError):
@@ -50,8 +51,13 @@ def make_expert(bddl_file):
     if len(goal) != 1:
         raise UnsupportedTask(f"{bddl_file}: the scripted expert solves single-predicate goals; got {goal}")
     predicate = [word.lower() for word in goal[0]]
+    if predicate[0] == "on" and len(predicate) == 3 and any(word in predicate[1] for word in PUSHED):
+        return PushExpert(predicate[1], predicate[2])
     if predicate[0] in ("in", "on") and len(predicate) == 3:
-        return PickPlaceExpert(predicate[1], predicate[2], predicate[0])
+        place = PickPlaceExpert(predicate[1], predicate[2], predicate[0])
+        if predicate[0] == "in":  # e.g. "open the top drawer and put the bowl inside"
+            return ChainedExpert(OpenDrawerExpert(predicate[2], only_if_closed=True), place)
+        return place
     if predicate[0] == "open" and len(predicate) == 2:
         return OpenDrawerExpert(predicate[1])
     if predicate[0] == "turnon" and len(predicate) == 2:
@@ -269,6 +275,10 @@ class PickPlaceExpert:
     def _finger_yaw(self, line_yaw: float, target_xy: np.ndarray) -> float:
         """The yaw that puts the fingers on ``line_yaw``: chosen once per grasp attempt (the
         equivalent the wrist can reach), then following the line's small changes."""
+        if self.arm.rotation[2, 2] > -0.9:
+            # not pointing down yet (e.g. after opening a drawer): the wrist prediction needs
+            # the hand's axis vertical, so choose later
+            return self.arm.finger_yaw + _wrap_half_turn(line_yaw - self.arm.finger_yaw)
         if self._yaw_attempt != self.retries:
             place_xy = self._target_point_and_top(self._env)[0][:2]
             self._yaw_attempt, self._attempt_yaw = (
@@ -390,6 +400,7 @@ class _JointExpert:
         self.body = model.jnt_bodyid[self.joint]
         self.geoms = _collision_geoms(model, self.body)
         self._model = model
+        self.home = self.arm.position.copy()
         self.phase, self.phase_steps, self.retries = "approach", 0, 0
 
     @property
@@ -419,14 +430,21 @@ class OpenDrawerExpert(_JointExpert):
     """
 
     STANDOFF = 0.08  # in front of the handle before moving in
+    RELEASE_STEPS = 8
 
-    def __init__(self, region: str):
-        self.region = region
+    def __init__(self, region: str, only_if_closed: bool = False):
+        """``only_if_closed``: a first step before placing something in ``region``, done at once
+        when the region is not in a drawer or its drawer is open already."""
+        self.region, self.only_if_closed = region, only_if_closed
 
     def reset(self, env, rng: np.random.Generator | None = None) -> None:
         robosuite_env = env.robosuite_env
         site = robosuite_env.object_sites_dict.get(self.region)
         joints = getattr(site, "joints", None) if site is not None else None
+        self._site_state = robosuite_env.object_states_dict.get(self.region)
+        if self.only_if_closed and (not joints or self._site_state.is_open()):
+            self.phase = "done"
+            return
         if not joints:
             raise UnsupportedTask(f"{self.region!r} is not a region of an articulated fixture in this scene")
         self._bind(env, joints[0])
@@ -457,9 +475,37 @@ class OpenDrawerExpert(_JointExpert):
             if self.phase_steps >= self.CLOSE_STEPS:
                 self._next("move")
             return arm.pose_action(arm.position, self.frame, CLOSE)
+        if self.phase == "move" and self._site_state.is_open():
+            self._next("let_go")
+            self.let_go_at = arm.position.copy()
         if self.phase == "move" and not self._stalled():
             return arm.pose_action(arm.position + 0.05 * self.outwards, self.frame, CLOSE)
-        return arm.pose_action(arm.position, self.frame, OPEN)  # give up, or let go to grasp again
+        if self.phase == "let_go":
+            # open, then back off out and up, clear of the drawer, for whatever comes next
+            if self.phase_steps > self.RELEASE_STEPS:
+                target = self.let_go_at + 0.15 * self.outwards + [0.0, 0.0, 0.10]
+                if np.linalg.norm(target - arm.position) < 0.02 or self.phase_steps > self.RELEASE_STEPS + 60:
+                    self._next("retract")
+                return arm.pose_action(target, self.frame, OPEN)
+            return arm.pose_action(self.let_go_at, self.frame, OPEN)
+        if self.phase == "retract":
+            # back where the arm started, still level, then point down there: turning the hand
+            # near the drawer sweeps the fingers into its front and pushes it shut, and out by
+            # the drawer the arm is stretched to its joint limits
+            if np.linalg.norm(self.home - arm.position) < 0.03 or self.phase_steps > 80:
+                self._next("point_down")
+            return arm.pose_action(self.home, self.frame, OPEN)
+        if self.phase == "point_down":
+            down = gripper_frame(
+                np.array([-self.outwards[1], self.outwards[0], 0.0]), np.array([0.0, 0.0, -1.0])
+            )
+            if arm.rotation[2, 2] < -0.95 or self.phase_steps > 60:
+                self._next("done")
+            return arm.pose_action(self.home, down, OPEN)
+        return arm.pose_action(arm.position, self.frame, OPEN)  # give up, done, or let go to grasp again
+
+    def done(self, env) -> bool:
+        return self.phase == "done"
 
 
 class TurnOnExpert(_JointExpert):
@@ -526,3 +572,103 @@ class TurnOnExpert(_JointExpert):
             turned = np.sign(self.turn) * min(abs(self.turn), 0.04 * self.phase_steps)
             return arm.action(self.grasp, self.start_yaw + turned, CLOSE)
         return arm.action(arm.position + [0.0, 0.0, 0.03], arm.finger_yaw, OPEN)
+
+
+class ChainedExpert:
+    """Experts run one after another: each hands over once its ``done(env)`` is true."""
+
+    def __init__(self, *experts):
+        self.experts = experts
+
+    def reset(self, env, rng: np.random.Generator | None = None) -> None:
+        self._rng, self.index = rng, 0
+        self.experts[0].reset(env, rng)
+
+    @property
+    def current(self):
+        return self.experts[self.index]
+
+    def __getattr__(self, name):  # phase, retries, ... of the expert acting now
+        if name in ("experts", "index", "_rng"):
+            raise AttributeError(name)
+        return getattr(self.current, name)
+
+    def act(self, obs, env) -> np.ndarray:
+        while self.index < len(self.experts) - 1 and self.current.done(env):
+            self.index += 1
+            self.current.reset(env, self._rng)
+        return self.current.act(obs, env)
+
+
+class PushExpert:
+    """Slide ``obj`` (flat: a plate) across the table onto ``target`` with the closed gripper.
+
+    The fingertips go down just above the table behind the object (on the side away from the
+    target), then push towards the target, steering to keep the object's centre on the line to
+    it; when the object turned off that line, the hand lifts and sets up behind it again.
+    """
+
+    CONTACT_GAP = 0.015  # behind the object's edge before pushing
+    HEIGHT = 0.012  # fingertips above the object's bottom
+    MAX_SETUPS = 6
+    DONE_DISTANCE = 0.01
+
+    def __init__(self, obj: str, target: str):
+        self.obj, self.target = obj, target
+        self._place = PickPlaceExpert(obj, target, "on")  # for its scene queries
+
+    def reset(self, env, rng: np.random.Generator | None = None) -> None:
+        self._place.reset(env, rng)
+        self.arm, self._env = self._place.arm, env
+        self.phase, self.phase_steps, self.retries = "approach", 0, 0
+        self.yaw = self.arm.finger_yaw
+
+    def _geometry(self):
+        box = self._place._object_box(self._env)
+        target = self._place._target_point_and_top(self._env)[0][:2]
+        to_target = target - box.center[:2]
+        distance = float(np.linalg.norm(to_target))
+        direction = to_target / max(distance, 1e-9)
+        radius = float(max(box.high[:2] - box.low[:2]) / 2)
+        return box, direction, distance, radius
+
+    def _next(self, phase: str) -> None:
+        self.phase, self.phase_steps = phase, 0
+
+    def act(self, obs, env) -> np.ndarray:
+        self.phase_steps += 1
+        arm, eef = self.arm, self.arm.position
+        box, direction, distance, radius = self._geometry()
+        z = box.low[2] + self.HEIGHT
+        behind = box.center[:2] - (radius + self.CONTACT_GAP) * direction
+        if self.phase == "approach" and self.phase_steps == 1:
+            # the hand's long side (the finger line) across the push: a broad pusher that does
+            # not reach back into whatever stands behind the object
+            across = _bearing(direction) + np.pi / 2
+            self.yaw = arm.yaw_for(across, behind, box.center[:2] + distance * direction)
+        if distance < self.DONE_DISTANCE and self.phase == "push":
+            self._next("retreat")
+        if self.phase == "approach":
+            target = np.array([behind[0], behind[1], z + 0.08])
+            if np.linalg.norm(target - eef) < 0.01 or self.phase_steps > 80:
+                self._next("descend")
+            return arm.action(target, self.yaw, CLOSE)
+        if self.phase == "descend":
+            target = np.array([behind[0], behind[1], z])
+            if np.linalg.norm(target - eef) < 0.008 or self.phase_steps > 40:
+                self._next("push")
+            return arm.action(target, self.yaw, CLOSE)
+        if self.phase == "push":
+            offset = eef[:2] - box.center[:2]
+            lateral = offset - (offset @ direction) * direction  # off the line through the centre
+            if np.linalg.norm(lateral) > 0.025 or np.linalg.norm(offset) > radius + 0.06:
+                self.retries += 1
+                self._next("lift" if self.retries <= self.MAX_SETUPS else "retreat")
+                return arm.action(eef, self.yaw, CLOSE)
+            step = min(0.04, distance + 0.005) * direction - 0.5 * lateral
+            return arm.action(np.array([eef[0] + step[0], eef[1] + step[1], z]), self.yaw, CLOSE)
+        if self.phase == "lift":
+            if eef[2] > z + 0.06 or self.phase_steps > 30:
+                self._next("approach")
+            return arm.action(eef + [0.0, 0.0, 0.08], self.yaw, CLOSE)
+        return arm.action(eef + [0.0, 0.0, 0.05], self.yaw, CLOSE)  # retreat
