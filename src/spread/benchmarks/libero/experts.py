@@ -56,7 +56,11 @@ def make_expert(bddl_file):
     if predicate[0] in ("in", "on") and len(predicate) == 3:
         place = PickPlaceExpert(predicate[1], predicate[2], predicate[0])
         if predicate[0] == "in":  # e.g. "open the top drawer and put the bowl inside"
-            return ChainedExpert(OpenDrawerExpert(predicate[2], only_if_closed=True), place)
+            return ChainedExpert(
+                SetAsideExpert(predicate[1], predicate[2]),
+                OpenDrawerExpert(predicate[2], only_if_closed=True),
+                place,
+            )
         return place
     if predicate[0] == "open" and len(predicate) == 2:
         return OpenDrawerExpert(predicate[1])
@@ -505,7 +509,7 @@ class OpenDrawerExpert(_JointExpert):
         return arm.pose_action(arm.position, self.frame, OPEN)  # give up, done, or let go to grasp again
 
     def done(self, env) -> bool:
-        return self.phase == "done"
+        return self.phase == "done" or (self.phase == "retreat" and self.phase_steps >= self.DONE_STEPS)
 
 
 class TurnOnExpert(_JointExpert):
@@ -672,3 +676,50 @@ class PushExpert:
                 self._next("approach")
             return arm.action(eef + [0.0, 0.0, 0.08], self.yaw, CLOSE)
         return arm.action(eef + [0.0, 0.0, 0.05], self.yaw, CLOSE)  # retreat
+
+
+class SetAsideExpert(PickPlaceExpert):
+    """Before opening a closed drawer to put ``obj`` in it: if ``obj`` stands where the drawer
+    and the hand pulling it will be, carry it sideways out of the way (done at once otherwise).
+    """
+
+    PULL = 0.17  # how far the drawer comes out, and some
+    LATERAL = 0.20  # set down this far to the side of the handle
+    DONE_STEPS = 10  # retreating this long ends it
+
+    def __init__(self, obj: str, region: str):
+        super().__init__(obj, region, "on")
+
+    def reset(self, env, rng: np.random.Generator | None = None) -> None:
+        super().reset(env, rng)
+        robosuite_env = env.robosuite_env
+        site = robosuite_env.object_sites_dict.get(self.target)
+        joints = getattr(site, "joints", None) if site is not None else None
+        state = robosuite_env.object_states_dict.get(self.target)
+        self.aside = None
+        if not joints or state.is_open():
+            self.phase = "done"
+            return
+        drawer = OpenDrawerExpert(self.target)
+        drawer.reset(env, rng)
+        handle = env.sim.data._data.geom_xpos[drawer.handle_geom][:2].copy()
+        outwards = drawer.outwards[:2] / np.linalg.norm(drawer.outwards[:2])
+        across = np.array([-outwards[1], outwards[0]])
+        box = self._object_box(env)
+        offset = box.center[:2] - handle
+        radius = float(max(box.high[:2] - box.low[:2]) / 2)
+        along, side = offset @ outwards, offset @ across
+        if along > self.PULL + radius or abs(side) > self.LATERAL:
+            self.phase = "done"
+            return
+        side_sign = 1.0 if side >= 0 else -1.0
+        self.aside = handle + max(along, radius) * outwards + side_sign * self.LATERAL * across
+        self.table = float(box.low[2])
+
+    def _target_point_and_top(self, env) -> tuple[np.ndarray, float]:
+        if self.aside is None:
+            return super()._target_point_and_top(env)
+        return np.array([self.aside[0], self.aside[1], self.table]), self.table
+
+    def done(self, env) -> bool:
+        return self.phase == "done" or (self.phase == "retreat" and self.phase_steps >= self.DONE_STEPS)
