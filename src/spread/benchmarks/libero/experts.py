@@ -7,7 +7,9 @@ The task's goal comes from its BDDL file (LIBERO's own parser). Supported goals:
   Flat boxes are grasped across their short side (gripper yaw aligned); bowls, ramekins and
   plates by the rim, at the rim point with most room for the hand. A grasp that did not lift the
   object is retried (off-centre, the next-best rim point).
-
+* ``(On plate region)``: push the plate across the table (its rim is too low to pinch).
+* ``(In obj region)`` with the region in a closed drawer: set the object aside if it is in the
+  drawer's way, open the drawer, then pick and place (``ChainedExpert``).
 * ``(Open region)`` of a sliding drawer: grasp the handle from the front (gripper horizontal,
   fingers closing vertically across the handle bar) and pull along the drawer's slide axis.
 * ``(Turnon obj)`` of a knob (the stove): grasp the knob's bar over its hinge, fingers across the
