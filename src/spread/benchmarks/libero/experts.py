@@ -448,7 +448,7 @@ class OpenDrawerExpert(_JointExpert):
         site = robosuite_env.object_sites_dict.get(self.region)
         joints = getattr(site, "joints", None) if site is not None else None
         self._site_state = robosuite_env.object_states_dict.get(self.region)
-        if self.only_if_closed and (not joints or self._site_state.is_open()):
+        if self.only_if_closed and (not joints or self._site_state is None or self._site_state.is_open()):
             self.phase = "done"
             return
         if not joints:
@@ -699,7 +699,7 @@ class SetAsideExpert(PickPlaceExpert):
         joints = getattr(site, "joints", None) if site is not None else None
         state = robosuite_env.object_states_dict.get(self.target)
         self.aside = None
-        if not joints or state.is_open():
+        if not joints or state is None or state.is_open():
             self.phase = "done"
             return
         drawer = OpenDrawerExpert(self.target)
