@@ -175,6 +175,19 @@ class _Arm:
                 return candidate
         return near
 
+    def reachable_frame(self, *frames: np.ndarray) -> np.ndarray:
+        """Of equivalent gripper frames (e.g. the same grasp a half turn about the approach
+        axis), the one that leaves the wrist joint nearest the middle of its range: the turn
+        there is about the rotation's component along the wrist's axis."""
+        data = self.sim.data
+        wrist = data.qpos[self.sim.model.jnt_qposadr[self.wrist]]
+        axis = data.xaxis[self.wrist]
+
+        def wrist_after(frame):
+            return wrist + Rotation.from_matrix(frame @ self.rotation.T).as_rotvec() @ axis
+
+        return min(frames, key=lambda frame: abs(wrist_after(frame) - self.wrist_range.mean()))
+
     def action(self, target: np.ndarray, yaw: float, gripper: float) -> np.ndarray:
         """Move to ``target`` pointing straight down, the fingers closing along ``yaw``."""
         finger_line = np.array([np.cos(yaw), np.sin(yaw), 0.0])
@@ -468,6 +481,12 @@ class OpenDrawerExpert(_JointExpert):
     def act(self, obs, env) -> np.ndarray:
         self.phase_steps += 1
         arm, handle = self.arm, self._data.geom_xpos[self.handle_geom].copy()
+        if self.phase == "approach" and self.phase_steps == 1:
+            # fingers closing up-down or down-up: the same grasp; take the one the wrist can turn to
+            vertical = np.array([0.0, 0.0, 1.0])
+            self.frame = arm.reachable_frame(
+                *(gripper_frame(v, -self.outwards) for v in (vertical, -vertical))
+            )
         if self.phase == "approach":
             target = handle + self.STANDOFF * self.outwards
             if np.linalg.norm(target - arm.position) < 0.01 or self.phase_steps > 120:
