@@ -176,17 +176,18 @@ class _Arm:
         return near
 
     def reachable_frame(self, *frames: np.ndarray) -> np.ndarray:
-        """Of equivalent gripper frames (e.g. the same grasp a half turn about the approach
-        axis), the one that leaves the wrist joint nearest the middle of its range: the turn
-        there is about the rotation's component along the wrist's axis."""
+        """The first of equivalent gripper frames (e.g. the same grasp a half turn about the
+        approach axis) that leaves the wrist joint clear of its limits, else the one nearest the
+        middle of its range; the wrist's turn is the rotation's component along its axis."""
         data = self.sim.data
         wrist = data.qpos[self.sim.model.jnt_qposadr[self.wrist]]
         axis = data.xaxis[self.wrist]
-
-        def wrist_after(frame):
-            return wrist + Rotation.from_matrix(frame @ self.rotation.T).as_rotvec() @ axis
-
-        return min(frames, key=lambda frame: abs(wrist_after(frame) - self.wrist_range.mean()))
+        low, high = self.wrist_range + [self.WRIST_MARGIN, -self.WRIST_MARGIN]
+        after = [wrist + Rotation.from_matrix(frame @ self.rotation.T).as_rotvec() @ axis for frame in frames]
+        for frame, value in zip(frames, after):
+            if low <= value <= high:
+                return frame
+        return frames[int(np.argmin([abs(value - self.wrist_range.mean()) for value in after]))]
 
     def action(self, target: np.ndarray, yaw: float, gripper: float) -> np.ndarray:
         """Move to ``target`` pointing straight down, the fingers closing along ``yaw``."""
@@ -482,7 +483,7 @@ class OpenDrawerExpert(_JointExpert):
         self.phase_steps += 1
         arm, handle = self.arm, self._data.geom_xpos[self.handle_geom].copy()
         if self.phase == "approach" and self.phase_steps == 1:
-            # fingers closing up-down or down-up: the same grasp; take the one the wrist can turn to
+            # fingers closing up-down or down-up: the same grasp; the first one the wrist can turn to
             vertical = np.array([0.0, 0.0, 1.0])
             self.frame = arm.reachable_frame(
                 *(gripper_frame(v, -self.outwards) for v in (vertical, -vertical))
