@@ -82,22 +82,32 @@ class Box:
     minor_axis_yaw: float  # yaw of the shorter horizontal principal axis
     elongation: float  # major / minor horizontal extent
 
+    @property
+    def footprint_radius(self) -> float:
+        """Half the larger horizontal extent."""
+        return float(max(self.high[:2] - self.low[:2]) / 2)
+
+
+_CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+
+
+def _geom_corners(model, data, geom: int) -> np.ndarray:
+    """World-frame corners (8, 3) of a geom's bounding box."""
+    center, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
+    return data.geom_xpos[geom] + (center + _CORNER_SIGNS * half) @ data.geom_xmat[geom].reshape(3, 3).T
+
 
 def object_box(sim, body_id: int) -> Box:
     """Corners of every collision geom of the object's subtree, with a 2-D PCA for its yaw."""
     model, data = sim.model._model, sim.data._data
     root = model.body_rootid[body_id]
     corners = []
-    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
     for geom in range(model.ngeom):
         if model.body_rootid[model.geom_bodyid[geom]] != root:
             continue
         if model.geom_contype[geom] == 0 and model.geom_conaffinity[geom] == 0:
             continue  # visual-only geometry
-        center, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
-        rotation = data.geom_xmat[geom].reshape(3, 3)
-        local = center + signs * half
-        corners.append(data.geom_xpos[geom] + local @ rotation.T)
+        corners.append(_geom_corners(model, data, geom))
     if not corners:
         position = data.xpos[body_id].copy()
         return Box(position, position, position, 0.0, 1.0)
@@ -531,7 +541,7 @@ class OpenDrawerExpert(_JointExpert):
         return arm.pose_action(arm.position, self.frame, OPEN)  # give up, done, or let go to grasp again
 
     def done(self, env) -> bool:
-        return self.phase == "done" or (self.phase == "retreat" and self.phase_steps >= self.DONE_STEPS)
+        return self.phase == "done"
 
 
 class TurnOnExpert(_JointExpert):
@@ -564,11 +574,7 @@ class TurnOnExpert(_JointExpert):
         self.turn = sign * np.sign(axis[2]) * self.TURN
         # the bar: the knob's geoms that rise clear of its dial; its long axis from a 2-D PCA
         anchor = data.xanchor[self.joint].copy()
-        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
-        corners = [
-            data.geom_xpos[g] + (signs * self._model.geom_size[g]) @ data.geom_xmat[g].reshape(3, 3).T
-            for g in self.geoms
-        ]
+        corners = [_geom_corners(self._model, data, g) for g in self.geoms]
         tall = [c for c in corners if c[:, 2].max() > anchor[2] + 0.03] or corners
         points = np.concatenate(tall)
         flat = points[:, :2] - points[:, :2].mean(axis=0)
@@ -655,8 +661,7 @@ class PushExpert:
         to_target = target - box.center[:2]
         distance = float(np.linalg.norm(to_target))
         direction = to_target / max(distance, 1e-9)
-        radius = float(max(box.high[:2] - box.low[:2]) / 2)
-        return box, direction, distance, radius
+        return box, direction, distance, box.footprint_radius
 
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
@@ -714,22 +719,18 @@ class SetAsideExpert(PickPlaceExpert):
 
     def reset(self, env, rng: np.random.Generator | None = None) -> None:
         super().reset(env, rng)
-        robosuite_env = env.robosuite_env
-        site = robosuite_env.object_sites_dict.get(self.target)
-        joints = getattr(site, "joints", None) if site is not None else None
-        state = robosuite_env.object_states_dict.get(self.target)
         self.aside = None
-        if not joints or state is None or state.is_open():
+        drawer = OpenDrawerExpert(self.target, only_if_closed=True)
+        drawer.reset(env, rng)
+        if drawer.done(env):  # not a drawer, or open already
             self.phase = "done"
             return
-        drawer = OpenDrawerExpert(self.target)
-        drawer.reset(env, rng)
         handle = env.sim.data._data.geom_xpos[drawer.handle_geom][:2].copy()
         outwards = drawer.outwards[:2] / np.linalg.norm(drawer.outwards[:2])
         across = np.array([-outwards[1], outwards[0]])
         box = self._object_box(env)
         offset = box.center[:2] - handle
-        radius = float(max(box.high[:2] - box.low[:2]) / 2)
+        radius = box.footprint_radius
         along, side = offset @ outwards, offset @ across
         if along > self.PULL + radius or abs(side) > self.LATERAL:
             self.phase = "done"
