@@ -141,10 +141,10 @@ def busy_cores(interval: float = 0.5) -> float:
         idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
         return sum(fields), idle
 
-    first = read()
+    first = second = read()
     if first is not None:
         time.sleep(interval)
-    second = read() if first is not None else None
+        second = read()
     if second is None:
         return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     total, idle = second[0] - first[0], second[1] - first[1]
