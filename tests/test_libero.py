@@ -367,10 +367,15 @@ def test_expert_solves_a_task_and_demo_round_trips(object_env, object_bench, tmp
         read_task_demos(broken)
 
 
-@pytest.mark.parametrize("task", [0, 7, 5], ids=["open_drawer", "turn_on_stove", "push_plate"])
-def test_goal_experts(task):
+@pytest.mark.parametrize(
+    "task, max_steps",
+    [(0, 300), (7, 300), (5, 300), (3, 600)],
+    ids=["open_drawer", "turn_on_stove", "push_plate", "set_aside_open_and_place"],
+)
+def test_goal_experts(task, max_steps):
     """LIBERO-GOAL's goals beyond pick and place: open the middle drawer (a slide), turn on the
-    stove (a knob), push the plate in front of the stove."""
+    stove (a knob), push the plate in front of the stove, and put the bowl in the top drawer,
+    which starts closed with the bowl in its way (three experts in a chain)."""
     from spread.benchmarks import get_benchmark
     from spread.benchmarks.libero.expert_rates import run_episode
 
@@ -378,9 +383,12 @@ def test_goal_experts(task):
     env = bench.make_env(task, cameras=False)
     try:
         expert = bench.expert(task)
-        success, steps = run_episode(env, expert, 0, bench.settle_steps, 300)
+        success, steps = run_episode(env, expert, 0, bench.settle_steps, max_steps)
         assert success, f"scripted expert failed on libero_goal task {task}, init state 0"
-        assert expert.phase == ("push" if task == 5 else "move")
+        if task == 3:
+            assert expert.index == 2 and expert.experts[0].aside is not None  # the bowl was moved
+        else:
+            assert expert.phase == ("push" if task == 5 else "move")
     finally:
         env.close()
 
