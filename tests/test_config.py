@@ -51,6 +51,7 @@ def test_overrides_are_parsed_to_the_field_type():
         ("algo.distill_kind=cosine", "choose from subspace, l2"),
         ("eval.model_selection=test", "choose from official, heldout"),
         ("policy.eval_noise=none", "policy.eval_noise='none' is not valid; choose from full, low"),
+        ("policy.text_norm=zscore", "policy.text_norm='zscore' is not valid; choose from none, suite"),
         ("train.batch_size=0", r"train.batch_size=0 is out of range; valid range \[1"),
         ("algo.prune_fraction=1.0", r"valid range \(0, 1\)"),
         ("protocol.n_pretrain=3", "pretrain-then-sequential"),

@@ -13,6 +13,7 @@ from spread.models.text import (
     TextEncoder,
     TextEncoderUnavailable,
     get_text_encoder,
+    standardize_over_suite,
 )
 
 torch.set_num_threads(1)
@@ -163,3 +164,28 @@ def test_hf_encoders_follow_libero_recipe(monkeypatch, name, dim):
     assert out[:, 0].tolist() == [2.0, 3.0]
     assert all(call[2] is True for call in calls if call[0] in ("tokenizer", "model"))  # local cache only
     assert ("tokenize", 25, "max_length") in calls  # LIBERO: 25 tokens, padded
+
+
+def test_standardize_over_suite_matches_float64_reference(minilm):
+    from spread.benchmarks import get_benchmark
+
+    bench = get_benchmark("tabletop_spatial")
+    raw = minilm.encode([bench.task(k).language for k in range(bench.n_tasks)])
+    out = standardize_over_suite(raw)
+    ref = raw.double().numpy()
+    ref = ref - ref.mean(0)
+    ref /= np.sqrt((ref**2).sum(1).mean())
+    np.testing.assert_allclose(out.numpy(), ref, rtol=0, atol=1e-6)
+    # left/right of the plate were 0.997 alike, 0.08 apart; now 3x as far apart, on unit-RMS vectors
+    assert float(raw[0] @ raw[1]) > 0.99 and float((raw[0] - raw[1]).norm()) < 0.1
+    assert float((out[0] - out[1]).norm()) > 0.2
+    torch.testing.assert_close(out.pow(2).sum(1).mean(), torch.tensor(1.0))
+
+
+@pytest.mark.parametrize(
+    "embeddings, message",
+    [(torch.ones(1, 4), "n >= 2"), (torch.ones(3), "n >= 2"), (torch.ones(3, 4), "one point")],
+)
+def test_standardize_over_suite_rejects_what_it_cannot_standardize(embeddings, message):
+    with pytest.raises(ValueError, match=message):
+        standardize_over_suite(embeddings)

@@ -102,6 +102,22 @@ def test_pretrain_then_sequential_and_heldout_selection(tmp_path, demo_dir):
     assert results["success_matrix"][0][0] == results["success_matrix"][1][0]
 
 
+def test_suite_text_norm_standardizes_over_every_task_of_the_suite(tmp_path, demo_dir):
+    from spread.benchmarks import get_benchmark
+    from spread.models.text import get_text_encoder, standardize_over_suite
+    from spread.training.trainer import task_embeddings
+
+    bench = get_benchmark(BENCH)
+    cfg = resolve_config(BENCH, "er", 0, "smoke", ["policy.text_norm=suite"])
+    every = get_text_encoder("minilm").encode([bench.task(k).language for k in range(bench.n_tasks)])
+    # a stream's embeddings are the suite's rows: they do not depend on which tasks it holds
+    torch.testing.assert_close(task_embeddings(cfg, bench, [2, 0]), standardize_over_suite(every)[[2, 0]])
+    cfg.policy.text_norm = "none"
+    torch.testing.assert_close(task_embeddings(cfg, bench, [2, 0]), every[[2, 0]])
+    results = smoke("er", tmp_path / "suite", demo_dir, "policy.text_norm=suite")
+    assert results["config"]["policy"]["text_norm"] == "suite" and results["status"] == "complete"
+
+
 def test_foreign_out_is_refused_with_how_to_force(tmp_path, demo_dir):
     out = tmp_path / "run"
     smoke("sequential", out, demo_dir)

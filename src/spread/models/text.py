@@ -182,6 +182,27 @@ class HFEncoder(TextEncoder):
         return out.float().numpy()
 
 
+def standardize_over_suite(embeddings: torch.Tensor) -> torch.Tensor:
+    """Centre a suite's instruction embeddings on their mean and scale them to unit RMS norm.
+
+    Sentence encoders put one suite's instructions close together: all-MiniLM's cosine between
+    "...blue cube left of the plate..." and "...right of the plate..." is 0.997, so what tells
+    the tasks apart is a 0.08-norm difference riding on a unit-norm common part. A linear layer
+    (FiLM, the language token) is blind to the centring, which its bias absorbs; the rescaling
+    makes the task-specific part of the input O(1), so it is learnt at the rate the rest is.
+    """
+    embeddings = torch.as_tensor(embeddings, dtype=torch.float32)
+    if embeddings.ndim != 2 or len(embeddings) < 2:
+        raise ValueError(
+            f"standardizing needs the (n >= 2, E) embeddings of a suite; got {tuple(embeddings.shape)}"
+        )
+    centred = embeddings - embeddings.mean(0)
+    rms = centred.pow(2).sum(1).mean().sqrt()
+    if not torch.isfinite(rms) or rms < 1e-6:
+        raise ValueError("the suite's instructions embed to one point: nothing to standardize")
+    return centred / rms
+
+
 TEXT_ENCODERS = ("minilm", "bert", "clip")
 
 

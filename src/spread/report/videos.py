@@ -23,9 +23,8 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
 
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, evaluate, save_video
-    from spread.models.text import get_text_encoder
     from spread.training.checkpoint import load_policy
-    from spread.training.trainer import load_run_config
+    from spread.training.trainer import load_run_config, task_embeddings
 
     notes = []
     for variant in variants:
@@ -44,12 +43,11 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
         cfg = load_run_config(run.run_dir)
         bench = get_benchmark(run.benchmark)
         policy = load_policy(policy_dir)
-        encoder = get_text_encoder(cfg.policy.text_encoder)
+        embeddings = task_embeddings(cfg, bench, run.task_order)
         folder = out_dir / run.benchmark / _safe(variant.label)
         written = 0
         for position, task_index in enumerate(run.task_order):
-            language = bench.task(task_index).language
-            runner = PolicyRunner(policy, encoder.encode([language])[0], cfg.data.seq_len)
+            runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len)
             torch.manual_seed(cfg.seed)
             result = evaluate(
                 runner, bench, task_index, [0], n_workers=0, image_size=cfg.data.image_size,

@@ -101,6 +101,9 @@ class PolicySection:
     # evaluation actions: "full" samples the GMM as LIBERO does; "low" samples its modes with a
     # fixed small std (robomimic's low-noise evaluation)
     eval_noise: str = "full"
+    # task embeddings: "none" feeds the encoder's vectors as LIBERO does; "suite" centres the
+    # suite's instructions on their mean and scales them to unit RMS (models.text.standardize_over_suite)
+    text_norm: str = "none"
 
 
 @dataclass
@@ -196,6 +199,10 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         # sample the GMM's modes with a small fixed std when acting (robomimic's low-noise
         # evaluation): Sequential's fresh-task success 0.87 against 0.60 with full sampling
         cfg.policy.eval_noise = "low"
+        # left/right-of-the-plate embed 0.997 alike and share one scene: with raw embeddings the
+        # replay methods never learnt the second task (ER 0/10; its policy ignored the instruction),
+        # with the suite-standardized ones ER reached 10/10 and kept the first at 7/10
+        cfg.policy.text_norm = "suite"
         cfg.algo.post_prune_epochs = 3
         cfg.eval.every = 5
         cfg.eval.n_episodes = 10
@@ -345,6 +352,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
     _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
     _check_choice("policy.eval_noise", cfg.policy.eval_noise, ("full", "low"))
+    _check_choice("policy.text_norm", cfg.policy.text_norm, ("none", "suite"))
     _check_choice("protocol.name", cfg.protocol.name, PROTOCOL_NAMES)
     _check_choice("device.amp", cfg.device.amp, ("auto", "bf16", "off"))
     if not (cfg.device.device in ("auto", "cpu", "cuda") or cfg.device.device.startswith("cuda:")):

@@ -91,6 +91,20 @@ def build_policy_config(cfg: RunConfig, joint_dim: int, gripper_dim: int, text_d
     )
 
 
+def task_embeddings(cfg: RunConfig, bench, task_indices) -> torch.Tensor:
+    """The policy's ``task_emb`` (n, E) for each of ``task_indices``, as ``policy.text_norm`` asks."""
+    from spread.models.text import get_text_encoder, standardize_over_suite
+
+    encoder = get_text_encoder(cfg.policy.text_encoder)
+    task_indices = [int(k) for k in task_indices]
+    if cfg.policy.text_norm == "none":
+        return encoder.encode([bench.task(k).language for k in task_indices])
+    # over every instruction of the suite (LIBERO embeds them all before the first task, too), so
+    # a task's embedding does not depend on how long the stream is
+    suite = encoder.encode([bench.task(k).language for k in range(bench.n_tasks)])
+    return standardize_over_suite(suite)[task_indices]
+
+
 def versions() -> dict[str, str]:
     import spread
 
@@ -232,12 +246,8 @@ class Trainer:
         return "; ".join(diffs[:5]) or "different keys"
 
     def _load_data(self) -> None:
-        from spread.models.text import get_text_encoder
-
         cfg = self.cfg
-        encoder = get_text_encoder(cfg.policy.text_encoder)
-        tasks = [self.bench.task(k) for k in self.task_order]
-        embeddings = encoder.encode([t.language for t in tasks])
+        embeddings = task_embeddings(cfg, self.bench, self.task_order)
         demo_dir = resolve_demo_dir(cfg, self.out)
         paths = ensure_demos(
             self.bench, demo_dir, self.task_order, cfg.data.n_demos, cfg.data.image_size, cfg.log.progress
