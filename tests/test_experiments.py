@@ -1,0 +1,57 @@
+"""The scripts under experiments/ run on real (smoke) run folders and say what they measured."""
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from spread.training import run_training
+
+torch.set_num_threads(1)
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    """Smoke runs laid out as `spread sweep` writes them: OUT/<benchmark>/<algo>/default/seed0."""
+    out = tmp_path_factory.mktemp("grid")
+    demos = tmp_path_factory.mktemp("demos")
+    for algo in ("sequential", "er", "spread"):
+        run_dir = out / "tabletop_object" / algo / "default" / "seed0"
+        run_training("tabletop_object", algo, 0, run_dir, "smoke", [f"data.demo_dir={demos}"])
+    return out
+
+
+def test_check_validation_lists_every_method_and_each_criterion(grid):
+    lines, ok = load_script("check_validation").check(grid)
+    text = "\n".join(lines)
+    for algo in ("sequential", "er", "spread"):
+        assert f"| {algo} | 1 |" in text
+    assert "freshly learned tasks succeed" in text and "Sequential forgets" in text
+    assert "er forgets less than Sequential" in text and "spread forgets less than Sequential" in text
+    assert "SPREAD − er" in text
+    assert ok == all("- [x]" in line for line in lines if line.startswith("- ["))
+
+
+def test_instruction_swap_prints_a_scene_by_instruction_table(grid):
+    run_dir = grid / "tabletop_object" / "er" / "default" / "seed0"
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "instruction_swap.py"), str(run_dir), "1", "--episodes", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    rows = [line for line in result.stdout.splitlines() if line.startswith("task ")]
+    assert len(rows) == 2 and all(len(row.split("|")) == 3 for row in rows)
+    assert "policy.text_norm=none" in result.stdout  # the smoke preset keeps the raw embeddings
