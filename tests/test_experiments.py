@@ -43,15 +43,26 @@ def test_check_validation_lists_every_method_and_each_criterion(grid):
     assert ok == all("- [x]" in line for line in lines if line.startswith("- ["))
 
 
-def test_instruction_swap_prints_a_scene_by_instruction_table(grid):
-    run_dir = grid / "tabletop_object" / "er" / "default" / "seed0"
+def probe(run_dir, *flags):
     result = subprocess.run(
-        [sys.executable, str(EXPERIMENTS / "instruction_swap.py"), str(run_dir), "1", "--episodes", "1"],
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1", "--episodes", "1", *flags],
         capture_output=True,
         text=True,
         timeout=300,
     )
     assert result.returncode == 0, result.stderr
-    rows = [line for line in result.stdout.splitlines() if line.startswith("task ")]
+    return result.stdout
+
+
+def test_probe_policy_swap_prints_a_scene_by_instruction_table(grid):
+    out = probe(grid / "tabletop_object" / "er" / "default" / "seed0", "--swap")
+    rows = [line for line in out.splitlines() if line.startswith("task ")]
     assert len(rows) == 2 and all(len(row.split("|")) == 3 for row in rows)
-    assert "policy.text_norm=none" in result.stdout  # the smoke preset keeps the raw embeddings
+    assert "policy.text_norm=none" in out  # the smoke preset keeps the raw embeddings
+
+
+def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
+    out = probe(grid / "tabletop_object" / "sequential" / "default" / "seed0", "--seeds", "2")
+    rows = [line for line in out.splitlines() if line.startswith("task ")]
+    assert [row.split(":")[0] for row in rows] == ["task 0", "task 1"]
+    assert all("over 2 seeds" in row for row in rows)

@@ -185,14 +185,15 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         return cfg  # the dataclass defaults are LIBERO's / the paper's
     if preset == "quick":
         # Sized from closed-loop probes on the tabletop suites (docs/training.md, "How quick was
-        # sized"): at lr 3e-3, ~1800 steps of batch 32 per task at 32 px / L = 4 reach 10/10 on a
-        # fresh task (lr 1e-3 needed 3000 steps for 9/10); 50 demos = 15 full passes of ~117 steps.
+        # sized"): lr 3e-3 learns a task at 32 px / L = 4 where 1e-3 did not in this budget; 50
+        # demos = 25 full passes of ~117 steps. Through the trainer, 15 passes left a fresh first
+        # task at 0.62 (6 re-evaluations of 10 episodes), 25 passes gave 0.83.
         cfg.data.image_size = 32
         cfg.data.seq_len = 4
         cfg.policy.size = "small"
         cfg.algo.rank = 24
         cfg.algo.n_memories = 200
-        cfg.train.n_epochs = 15
+        cfg.train.n_epochs = 25
         cfg.train.lr = 3e-3
         cfg.train.lr_min = 3e-4
         cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
