@@ -206,10 +206,13 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.policy.text_norm = "suite"
         cfg.algo.post_prune_epochs = 3
         cfg.eval.every = 5
-        cfg.eval.n_episodes = 10
+        # LIBERO's 20 episodes: with 10, model selection (LIBERO's strict-improvement rule, ties
+        # keep the earliest) picked a first task's epoch-10 policy (0.52 re-evaluated) over its
+        # epoch-25 one (0.83) on four lucky 8/10 ties
+        cfg.eval.n_episodes = 20
         cfg.eval.max_steps = 0
         cfg.eval.heldout_episodes = 5
-        cfg.eval.n_envs = 10  # one worker per episode: the policy sees all episodes in one batch
+        cfg.eval.n_envs = 20  # one worker per episode: the policy sees all episodes in one batch
         cfg.protocol.n_tasks = 3
         return cfg
     # smoke: every stage once, in seconds
