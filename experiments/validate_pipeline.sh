@@ -9,9 +9,10 @@
 #
 # Usage: experiments/validate_pipeline.sh [OUT] [extra `spread sweep` flags, e.g. --backend ray]
 # It is idempotent: rerun the same command to resume after an interruption.
-# Cost: 3 suites x 5 methods x 3 seeds = 45 quick runs; on one core of the 2-core reference
-# machine a Sequential / EWC run takes ~11 min and a replay run (ER, M2Distill, SPREAD) 15-20 min,
-# so ~11 CPU-hours in all: use --backend ray (one CPU per run) on a bigger machine or a cluster.
+# Cost: 3 suites x 5 methods x 3 seeds = 45 quick runs; with two runs side by side on the 2-core
+# reference machine (one thread each) a Sequential run takes ~17 min, EWC ~23 min and M2Distill
+# ~29 min, so the grid is ~10 hours there: use --backend ray (one CPU per run) on a bigger machine
+# or a cluster.
 set -euo pipefail
 
 OUT="${1:-runs/validation}"
