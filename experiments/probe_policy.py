@@ -5,8 +5,8 @@
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
-evaluation (10 episodes in ``quick``, binomial noise ±0.15), and the model-selection score behind it
-is the best of several, so it is optimistic.
+evaluation (20 episodes in ``quick``, binomial noise ±0.11 at p = 0.5), and the model-selection
+score behind it is the best of several, so it is optimistic.
 
 ``--swap``: rolls the policy out in the scene of every learnt task under each learnt task's
 instruction. A policy that reads the instruction succeeds on the diagonal only; one that ignores it
@@ -37,13 +37,21 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=6, help="evaluation seeds per task (re-evaluation)")
     parser.add_argument("--swap", action="store_true", help="scene x instruction table instead")
     args = parser.parse_args()
-    results = json.loads((args.run_dir / "results.json").read_text())
+    results_path = args.run_dir / "results.json"
+    if not results_path.is_file():
+        parser.error(f"{results_path} does not exist: RUN_DIR must be a run folder")
+    results = json.loads(results_path.read_text())
+    policy_dir = args.run_dir / "policies" / f"stage_{args.stage}"
+    if args.stage < 0 or not policy_dir.is_dir():
+        saved = sorted(d.name for d in (args.run_dir / "policies").glob("stage_*"))
+        listed = ", ".join(saved) or "none"
+        parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
     cfg = load_run_config(args.run_dir)
     bench = get_benchmark(results["benchmark"])
     learnt = [k for stage in results["stages"][: args.stage + 1] for k in stage]
     order = results["task_order"]
     embeddings = task_embeddings(cfg, bench, order)
-    policy = load_policy(args.run_dir / "policies" / f"stage_{args.stage}")
+    policy = load_policy(policy_dir)
 
     def success(scene: int, instruction: int, seed: int) -> float:
         torch.manual_seed(seed)

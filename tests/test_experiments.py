@@ -66,3 +66,23 @@ def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
     rows = [line for line in out.splitlines() if line.startswith("task ")]
     assert [row.split(":")[0] for row in rows] == ["task 0", "task 1"]
     assert all("over 2 seeds" in row for row in rows)
+
+
+@pytest.mark.parametrize(
+    "where, stage, message",
+    [
+        ("missing", "1", "must be a run folder"),
+        ("er", "5", "no policy saved after stage 5"),
+        ("er", "-1", "no policy saved after stage -1"),
+    ],
+)
+def test_probe_policy_names_a_missing_run_or_stage(grid, where, stage, message):
+    run_dir = grid / "tabletop_object" / where / "default" / "seed0"
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), stage],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and message in result.stderr
+    assert "Traceback" not in result.stderr
