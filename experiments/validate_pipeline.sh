@@ -10,8 +10,8 @@
 # Usage: experiments/validate_pipeline.sh [OUT] [extra `spread sweep` flags, e.g. --backend ray]
 # It is idempotent: rerun the same command to resume after an interruption.
 # Cost: 3 suites x 5 methods x 3 seeds = 45 quick runs; with two runs side by side on the 2-core
-# reference machine (one thread each) a Sequential run takes ~17 min, EWC ~23 min and M2Distill
-# ~29 min, so the grid is ~10 hours there: use --backend ray (one CPU per run) on a bigger machine
+# reference machine (one thread each) a Sequential run takes ~17 min, ER ~21, EWC ~23, M2Distill
+# ~29 and SPREAD ~32 min, so the grid is ~10 hours there: use --backend ray (one CPU per run) on a bigger machine
 # or a cluster.
 set -euo pipefail
 
