@@ -6,6 +6,10 @@ Criteria, per suite: freshly learned tasks succeed (mean over methods, seeds and
 >= 0.8, also listed per method), Sequential forgets (NBT >= 0.3), ER and SPREAD forget less than
 Sequential. SPREAD against ER and M2Distill is reported as measured, not judged. Writes
 OUT/report/validation.md and exits 1 when a criterion fails.
+
+Beside each method's mean c_kk stands its mean selection score: the best point of each task's
+curve, the score that picked the checkpoint c_kk re-evaluates. The best of several noisy
+evaluations is optimistic, so the gap between the two is the selection's optimism, not forgetting.
 """
 
 from __future__ import annotations
@@ -29,6 +33,11 @@ def fresh_success(variant) -> float:
     )
 
 
+def selection_score(variant) -> float:
+    """Mean over seeds and tasks of the best curve point (ties keep the earliest: the same value)."""
+    return float(np.mean([np.mean([max(curve) for curve in run.curves]) for run in variant.runs]))
+
+
 def check(out: Path) -> tuple[list[str], bool]:
     loaded = load_runs([out])
     lines, ok = ["# Pipeline validation", ""], True
@@ -39,8 +48,8 @@ def check(out: Path) -> tuple[list[str], bool]:
             lines += [
                 f"### {benchmark}",
                 "",
-                "| method | seeds | mean c_kk | FWT | NBT | AUC |",
-                "|:--|:-:|:-:|:-:|:-:|:-:|",
+                "| method | seeds | mean c_kk | at selection | FWT | NBT | AUC |",
+                "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
             ]
             for algo, variant in by_algo.items():
                 metrics = " | ".join(
@@ -48,7 +57,8 @@ def check(out: Path) -> tuple[list[str], bool]:
                     for m in ("fwt", "nbt", "auc")
                 )
                 lines.append(
-                    f"| {algo} | {len(variant.runs)} | {100 * fresh_success(variant):.1f} | {metrics} |"
+                    f"| {algo} | {len(variant.runs)} | {100 * fresh_success(variant):.1f} "
+                    f"| {100 * selection_score(variant):.1f} | {metrics} |"
                 )
             lines.append("")
             fresh = float(np.mean([fresh_success(v) for v in by_algo.values()])) if by_algo else float("nan")

@@ -1,10 +1,12 @@
 """The scripts under experiments/ run on real (smoke) run folders and say what they measured."""
 
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -41,6 +43,17 @@ def test_check_validation_lists_every_method_and_each_criterion(grid):
     assert "er forgets less than Sequential" in text and "spread forgets less than Sequential" in text
     assert "SPREAD − er" in text
     assert ok == all("- [x]" in line for line in lines if line.startswith("- ["))
+
+
+def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
+    script = load_script("check_validation")
+    results = json.loads(
+        (grid / "tabletop_object" / "sequential" / "default" / "seed0" / "results.json").read_text()
+    )
+    selected = np.mean([max(curve) for curve in results["curves"]])
+    fresh = np.mean([row[k] for k, row in enumerate(results["success_matrix"])])
+    row = next(line for line in script.check(grid)[0] if line.startswith("| sequential |"))
+    assert row.startswith(f"| sequential | 1 | {100 * fresh:.1f} | {100 * selected:.1f} |")
 
 
 def probe(run_dir, *flags):
