@@ -175,3 +175,35 @@ def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "spread train: error: unknown config key 'algo.rnak'" in err and "algo.rank" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_trainer_evaluates_with_the_seeds_and_init_states_a_replay_uses(tmp_path, demo_dir, monkeypatch):
+    """experiments/probe_policy.py --reproduce replays evaluations from these helpers: they must agree."""
+    import spread.evaluation as evaluation
+    from spread.benchmarks import get_benchmark
+    from spread.training.trainer import eval_init_ids, matrix_eval_seed, selection_eval_seed
+
+    calls, real = [], evaluation.evaluate
+
+    def recording(runner, bench, task, init_ids, **kwargs):
+        calls.append((task, list(init_ids), kwargs["seed"]))
+        return real(runner, bench, task, init_ids, **kwargs)
+
+    monkeypatch.setattr(evaluation, "evaluate", recording)
+    results = smoke("sequential", tmp_path / "run", demo_dir, "eval.model_selection=heldout")
+    cfg = resolve_config(BENCH, "sequential", 0, "smoke", ["eval.model_selection=heldout"])
+    bench, order = get_benchmark(BENCH), results["task_order"]
+    expected = []
+    for position, task in enumerate(order):
+        stage = position  # sequential protocol: one task per stage
+        for epoch in results["curve_epochs"][position]:
+            expected.append(
+                (task, eval_init_ids(cfg, bench, task, True), selection_eval_seed(0, position, stage, epoch))
+            )
+        for seen in range(stage + 1):
+            ids = eval_init_ids(cfg, bench, order[seen], False)
+            expected.append((order[seen], ids, matrix_eval_seed(0, seen, stage)))
+    assert calls == expected
+    assert expected[0][1] != expected[len(results["curve_epochs"][0])][1]  # held-out selection ids differ
+    # runs already written replay only while these conventions hold: changing them is a format change
+    assert (matrix_eval_seed(0, 1, 1), selection_eval_seed(0, 1, 1, 10)) == (462622800, 2296718886)

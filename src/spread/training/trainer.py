@@ -143,6 +143,29 @@ def derived_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
 
 
+def selection_eval_seed(run_seed: int, position: int, stage: int, epoch: int, phase: int = 0) -> int:
+    """The seed of the model-selection evaluation of task ``position`` at ``epoch`` of ``stage``.
+
+    ``phase`` 1 is PackNet's post-prune finetuning. With the saved policies, these seeds let anyone
+    replay an evaluation the trainer ran (``experiments/probe_policy.py --reproduce``).
+    """
+    return derived_seed(run_seed, position, 1, stage, phase, epoch)
+
+
+def matrix_eval_seed(run_seed: int, position: int, stage: int) -> int:
+    """The seed of the success-matrix evaluation of task ``position`` after ``stage``."""
+    return derived_seed(run_seed, position, 2, stage)
+
+
+def eval_init_ids(cfg: RunConfig, bench, task: int, selection: bool) -> list[int]:
+    """The init states an evaluation of benchmark task ``task`` starts from."""
+    e = cfg.eval
+    if selection and e.model_selection == "heldout":
+        n_init = len(bench.init_states(task))
+        return list(range(n_init - e.heldout_episodes, n_init))  # disjoint from the test ids
+    return list(range(e.n_episodes))
+
+
 def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
     from spread.benchmarks import demo_cache_name
 
@@ -350,14 +373,7 @@ class Trainer:
         atomic_write_json(self.out / "results.json", self.results)
 
     # -- evaluation -------------------------------------------------------------------------
-    def _init_ids(self, task: int, selection: bool) -> list[int]:
-        e = self.cfg.eval
-        if selection and e.model_selection == "heldout":
-            n_init = len(self.bench.init_states(task))
-            return list(range(n_init - e.heldout_episodes, n_init))  # disjoint from the test ids
-        return list(range(e.n_episodes))
-
-    def evaluate_task(self, policy, position: int, stage: int, selection: bool, tag: tuple) -> float:
+    def evaluate_task(self, policy, position: int, stage: int, selection: bool, seed: int) -> float:
         """Success rate of ``policy`` on the task at stream position ``position``."""
         from spread.evaluation import PolicyRunner, evaluate
 
@@ -365,7 +381,6 @@ class Trainer:
         task = self.task_order[position]
         policy = self.method.eval_policy(policy, stage, self.ctx)
         runner = PolicyRunner(policy, self.embeddings[position], cfg.data.seq_len, self.device)
-        seed = derived_seed(cfg.seed, position, *tag)
         started = time.perf_counter()
         devices = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):  # evaluation never perturbs the training RNG stream
@@ -374,7 +389,7 @@ class Trainer:
                 runner,
                 self.bench,
                 task,
-                self._init_ids(task, selection),
+                eval_init_ids(cfg, self.bench, task, selection),
                 n_workers=cfg.eval.n_envs,
                 image_size=cfg.data.image_size,
                 max_steps=cfg.eval.max_steps or None,
@@ -394,9 +409,8 @@ class Trainer:
     def _selection_eval(self, stage: int, epoch: int, record: bool, phase: int = 0) -> float:
         scores = []
         for position in self.stages[stage]:
-            rate = self.evaluate_task(
-                self.policy, position, stage, selection=True, tag=(1, stage, phase, epoch)
-            )
+            seed = selection_eval_seed(self.cfg.seed, position, stage, epoch, phase)
+            rate = self.evaluate_task(self.policy, position, stage, selection=True, seed=seed)
             scores.append(rate)
             if record:
                 self.results["curves"][position].append(rate)
@@ -587,8 +601,9 @@ class Trainer:
         stage_of = {p: s for s, members in enumerate(self.stages) for p in members}
         row = {}
         for position in self.logger.progress(seen, f"evaluate {len(seen)} task(s)"):
+            seed = matrix_eval_seed(self.cfg.seed, position, stage)
             row[position] = self.evaluate_task(
-                self.policy, position, stage_of[position], selection=False, tag=(2, stage)
+                self.policy, position, stage_of[position], selection=False, seed=seed
             )
         for tau in self.stages[stage]:  # a jointly learned stage fills each of its rows the same way
             for position, rate in row.items():
