@@ -2,6 +2,7 @@
 
     python experiments/probe_policy.py RUN_DIR STAGE [--seeds 6] [--episodes 10]
     python experiments/probe_policy.py RUN_DIR STAGE --swap [--episodes 10]
+    python experiments/probe_policy.py RUN_DIR STAGE --reproduce
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
@@ -12,12 +13,21 @@ score behind it is the best of several, so it is optimistic.
 instruction. A policy that reads the instruction succeeds on the diagonal only; one that ignores it
 scores the same along a row. On tabletop_spatial, tasks 0 and 1 share one scene and differ only
 in "left"/"right of the plate", so the off-diagonal entries there are "did it pick the other cube".
+
+``--reproduce``: replays the trainer's own evaluations of the saved policy with the trainer's seeds
+and init states: the success-matrix row of STAGE (exit 1 when an entry differs) and the selection
+score of the checkpoint that was kept. The selection replay can only match where the method's
+end-of-task step leaves the policy as selected: EWC's Fisher pass runs in training mode and moves
+BatchNorm statistics. Replays are exact on the machine kind (CPU / GPU) that trained the run.
+PackNet is refused: it evaluates each task with a weight mask that the saved policy does not hold.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +36,13 @@ import torch
 from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner, evaluate
 from spread.training.checkpoint import load_policy
-from spread.training.trainer import load_run_config, task_embeddings
+from spread.training.trainer import (
+    eval_init_ids,
+    load_run_config,
+    matrix_eval_seed,
+    selection_eval_seed,
+    task_embeddings,
+)
 
 
 def main() -> None:
@@ -35,7 +51,9 @@ def main() -> None:
     parser.add_argument("stage", type=int)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seeds", type=int, default=6, help="evaluation seeds per task (re-evaluation)")
-    parser.add_argument("--swap", action="store_true", help="scene x instruction table instead")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--swap", action="store_true", help="scene x instruction table instead")
+    mode.add_argument("--reproduce", action="store_true", help="replay the trainer's evaluations")
     args = parser.parse_args()
     results_path = args.run_dir / "results.json"
     if not results_path.is_file():
@@ -46,6 +64,10 @@ def main() -> None:
         saved = sorted(d.name for d in (args.run_dir / "policies").glob("stage_*"))
         listed = ", ".join(saved) or "none"
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
+    if results["algo"] == "packnet":
+        parser.error(
+            "PackNet evaluates each task with its own weight mask, which the saved policy does not hold"
+        )
     cfg = load_run_config(args.run_dir)
     bench = get_benchmark(results["benchmark"])
     learnt = [k for stage in results["stages"][: args.stage + 1] for k in stage]
@@ -53,14 +75,17 @@ def main() -> None:
     embeddings = task_embeddings(cfg, bench, order)
     policy = load_policy(policy_dir)
 
-    def success(scene: int, instruction: int, seed: int) -> float:
+    def success(scene: int, instruction: int, seed: int, init_ids=None, n_workers: int = 0) -> float:
         torch.manual_seed(seed)
         result = evaluate(
             PolicyRunner(policy, embeddings[instruction], cfg.data.seq_len), bench, order[scene],
-            range(args.episodes), n_workers=0, image_size=cfg.data.image_size,
-            max_steps=cfg.eval.max_steps or None, seed=seed,
+            range(args.episodes) if init_ids is None else init_ids, n_workers=n_workers,
+            image_size=cfg.data.image_size, max_steps=cfg.eval.max_steps or None, seed=seed,
         )  # fmt: skip
         return result.success_rate
+
+    if args.reproduce:
+        sys.exit(reproduce(args.stage, results, cfg, bench, learnt, success))
 
     print(
         f"{results['algo']} on {results['benchmark']}, policy after stage {args.stage} "
@@ -77,6 +102,36 @@ def main() -> None:
         rates = [success(task, task, seed) for seed in range(args.seeds)]
         listed = ", ".join(f"{rate:.1f}" for rate in rates)
         print(f"task {task}: mean {np.mean(rates):.2f} over {args.seeds} seeds ({listed})", flush=True)
+
+
+def reproduce(stage: int, results: dict, cfg, bench, learnt: list[int], success) -> int:
+    """Replay the trainer's evaluations of the policy saved after ``stage``; 1 if the matrix row differs."""
+    order, row_index = results["task_order"], results["stages"][stage][-1]
+    row = results["success_matrix"][row_index]
+    print(
+        f"{results['algo']} on {results['benchmark']}: the trainer's evaluations of its stage-{stage} policy"
+    )
+    differs = 0
+    for position in learnt:
+        ids = eval_init_ids(cfg, bench, order[position], selection=False)
+        seed = matrix_eval_seed(cfg.seed, position, stage)
+        rate = success(position, position, seed, ids, cfg.eval.n_envs)
+        same = math.isclose(rate, row[position])
+        differs += not same
+        print(f"success matrix [{row_index}][{position}]: recorded {row[position]:.2f}, replayed {rate:.2f}"
+              f"{'' if same else '  DIFFERENT'}", flush=True)  # fmt: skip
+    for position in results["stages"][stage]:
+        epoch = results["best_epochs"][position]
+        recorded = results["curves"][position][results["curve_epochs"][position].index(epoch)]
+        ids = eval_init_ids(cfg, bench, order[position], selection=True)
+        rate = success(
+            position, position, selection_eval_seed(cfg.seed, position, stage, epoch), ids, cfg.eval.n_envs
+        )
+        print(
+            f"selection of task {position} at epoch {epoch}: recorded {recorded:.2f}, replayed {rate:.2f}",
+            flush=True,
+        )
+    return 1 if differs else 0
 
 
 if __name__ == "__main__":

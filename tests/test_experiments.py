@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -79,6 +80,49 @@ def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
     rows = [line for line in out.splitlines() if line.startswith("task ")]
     assert [row.split(":")[0] for row in rows] == ["task 0", "task 1"]
     assert all("over 2 seeds" in row for row in rows)
+
+
+def copy_run(grid, method, tmp_path, **changes):
+    """A copy of a smoke run whose results.json has ``changes`` applied (the policies are the same)."""
+    run_dir = tmp_path / method
+    shutil.copytree(grid / "tabletop_object" / method / "default" / "seed0", run_dir)
+    results = json.loads((run_dir / "results.json").read_text())
+    results.update(changes)
+    (run_dir / "results.json").write_text(json.dumps(results))
+    return run_dir, results
+
+
+def test_probe_policy_reproduce_replays_the_success_matrix_row_and_the_selection(grid, tmp_path):
+    run_dir, results = copy_run(grid, "sequential", tmp_path)
+    out = probe(run_dir, "--reproduce")
+    lines = [line for line in out.splitlines() if "recorded" in line]
+    row = results["success_matrix"][1]
+    assert lines[:2] == [
+        f"success matrix [1][{k}]: recorded {row[k]:.2f}, replayed {row[k]:.2f}" for k in range(2)
+    ]
+    assert lines[2].startswith(f"selection of task 1 at epoch {results['best_epochs'][1]}: recorded")
+    # a recorded entry the saved policy does not give back is flagged, and the exit status says so
+    tampered = [row[:] for row in results["success_matrix"]]
+    tampered[1][0] = 1.0 - tampered[1][0]
+    run_dir, _ = copy_run(grid, "sequential", tmp_path / "tampered", success_matrix=tampered)
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1", "--reproduce"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 1 and "[1][0]" in result.stdout and "DIFFERENT" in result.stdout
+
+
+def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, tmp_path):
+    run_dir, _ = copy_run(grid, "er", tmp_path, algo="packnet")
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "weight mask" in result.stderr and "Traceback" not in result.stderr
 
 
 @pytest.mark.parametrize(
