@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from spread.report import ResultsError, build_report, load_runs, read_results
-from spread.report.aggregate import forgetting_per_step, group_runs, seen_success_per_step
+from spread.report.aggregate import algo_keys_read, forgetting_per_step, group_runs, seen_success_per_step
 from spread.report.runs import parse_results
 from spread.report.tables import main_table, to_latex, to_markdown
 
@@ -191,6 +191,25 @@ def test_ablations_are_their_own_rows_labelled_by_differing_keys(runs_root: Path
     assert rank_table.row_labels == ["spread (default: rank=48)", "spread (rank=16)"]
     loss_table = next(t for t in output.ablations if "loss components" in t.title)
     assert loss_table.row_labels == ["spread (default: lambda_image=0.005)", "spread (no lambda_image)"]
+
+
+def test_a_setting_the_method_never_reads_does_not_make_a_variant(tmp_path: Path) -> None:
+    """A preset that changes SPREAD's loss weights leaves Sequential's runs one variant."""
+    root = tmp_path / "runs"
+    for algo in ("sequential", "spread"):
+        for seed, lambda_image in ((0, 0.03), (1, 0.005)):
+            config = copy.deepcopy(BASE_CONFIG)
+            config["algo"].update(name=algo, lambda_image=lambda_image)
+            write_run(root, synthetic_results(algo, seed, config=config))
+    (group,) = group_runs(load_runs([root]).runs, default_config=lambda run: None)
+    by_algo = {}
+    for variant in group.variants:
+        by_algo.setdefault(variant.algo, []).append(variant)
+    assert [len(v.runs) for v in by_algo["sequential"]] == [2]
+    assert sorted(len(v.runs) for v in by_algo["spread"]) == [1, 1]  # SPREAD reads it: two variants
+    assert algo_keys_read("sequential") == {"name"}
+    assert {"lambda_image", "rank", "n_memories"} <= algo_keys_read("spread")
+    assert algo_keys_read("no-such-method") is None  # then every setting is compared
 
 
 def test_without_known_default_every_variant_is_labelled(tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ which it differs. Different seeds of one variant are what the mean ± s.e. is ta
 
 from __future__ import annotations
 
+import functools
 import json
 import warnings
 from collections.abc import Callable
@@ -69,14 +70,49 @@ def flatten_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+@functools.cache
+def algo_keys_read(algo: str) -> frozenset[str] | None:
+    """The ``algo.*`` settings method ``algo``'s builder reads, or None when that cannot be told.
+
+    Found by building the method from a config that records what is read: every builder reads
+    its settings when it builds (they become arguments of its parts).
+    """
+    try:
+        from spread.algos import build_method
+        from spread.training.config import AlgoConfig
+    except ImportError:
+        return None
+    read: set[str] = set()
+
+    class RecordingAlgoConfig(AlgoConfig):
+        def __getattribute__(self, name: str):
+            if not name.startswith("_"):
+                read.add(name)
+            return super().__getattribute__(name)
+
+    try:
+        build_method(RecordingAlgoConfig(name=algo))
+    except Exception:  # an unknown method (an older run) or a builder that needs more: compare all
+        return None
+    return frozenset(read | {"name"})
+
+
 def comparable_config(config: dict[str, Any]) -> dict[str, Any]:
+    """The flattened config keys that can make two runs of a method differ.
+
+    Beside the ignored keys, an ``algo.*`` setting the method never reads (SPREAD's loss weights in
+    a Sequential run) is dropped: a preset that changes it leaves such a run's learning unchanged.
+    """
     flat = flatten_config(config)
+    algo = flat.get("algo.name")
+    read = algo_keys_read(algo) if isinstance(algo, str) else None
     return {
         k: v
         for k, v in flat.items()
         if k not in IGNORED_CONFIG_KEYS
         and k.rsplit(".", 1)[-1] not in IGNORED_CONFIG_KEYS
         and not k.startswith(IGNORED_CONFIG_SECTIONS)
+        and (read is None or not k.startswith("algo.") or k[len("algo.") :] in read)
     }
 
 
