@@ -85,6 +85,13 @@ def test_rank_above_feature_size_and_task_counts():
         )
 
 
+def test_quick_preset_uses_one_set_of_distillation_weights_on_every_suite():
+    for suite in ("object", "spatial", "goal"):
+        cfg = make_preset("quick", f"tabletop_{suite}", "spread")
+        assert cfg.algo.lambda_policy == 0.003
+        assert cfg.algo.lambda_image == cfg.algo.lambda_text == cfg.algo.lambda_extra == 0.005
+
+
 def test_paper_preset_per_suite_weights_and_libero_defaults():
     expected = {"object": (0.003, 0.005), "spatial": (0.005, 0.03), "goal": (0.01, 0.3)}
     for suite, (lambda_p, lambda_feat) in expected.items():

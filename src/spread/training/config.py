@@ -166,12 +166,15 @@ def suite_of(benchmark: str) -> str | None:
     return None
 
 
+def _set_distillation_weights(cfg: RunConfig, lambda_p: float, lambda_feat: float) -> None:
+    cfg.algo.lambda_policy = lambda_p
+    cfg.algo.lambda_image = cfg.algo.lambda_text = cfg.algo.lambda_extra = lambda_feat
+
+
 def _apply_paper_weights(cfg: RunConfig) -> None:
     suite = suite_of(cfg.benchmark)
     if suite is not None:
-        lambda_p, lambda_feat = PAPER_WEIGHTS[suite]
-        cfg.algo.lambda_policy = lambda_p
-        cfg.algo.lambda_image = cfg.algo.lambda_text = cfg.algo.lambda_extra = lambda_feat
+        _set_distillation_weights(cfg, *PAPER_WEIGHTS[suite])
 
 
 def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunConfig:
@@ -193,6 +196,12 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.policy.size = "small"
         cfg.algo.rank = 24
         cfg.algo.n_memories = 200
+        # one set of distillation weights on every suite, the paper's OBJECT ones: its larger
+        # SPATIAL / GOAL weights were tuned on LIBERO's features. Here the raw image-feature
+        # distance is of one order on all suites (2e3-1e4 at the start of a task), so GOAL's 0.3
+        # made the weighted image term 100-250x the BC loss, and neither M2Distill nor SPREAD
+        # learnt a new object (grid 4, tabletop_goal seed 0, task 2: c_22 0.05 and 0.0; ER 0.95)
+        _set_distillation_weights(cfg, *PAPER_WEIGHTS["object"])
         cfg.train.n_epochs = 25
         cfg.train.lr = 3e-3
         cfg.train.lr_min = 3e-4
