@@ -18,7 +18,8 @@ in "left"/"right of the plate", so the off-diagonal entries there are "did it pi
 and init states: the success-matrix row of STAGE (exit 1 when an entry differs) and the selection
 score of the checkpoint that was kept. The selection replay can only match where the method's
 end-of-task step leaves the policy as selected: EWC's Fisher pass runs in training mode and moves
-BatchNorm statistics. Replays are exact on the machine kind (CPU / GPU) that trained the run.
+BatchNorm statistics. A replay runs on the CPU with the run's worker count (``eval.n_envs``);
+it is exact for a run trained on the CPU (checked on grid 4), not promised for one trained on a GPU.
 PackNet is refused: it evaluates each task with a weight mask that the saved policy does not hold.
 """
 
