@@ -120,7 +120,7 @@ def test_table_numbers_are_mean_and_stderr_over_seeds(runs_root: Path) -> None:
     assert len(groups) == 1
     table = main_table(groups[0])
     assert table.row_labels == ["sequential", "er", "spread"]
-    assert table.column_groups == ["tabletop_goal", "tabletop_object"]
+    assert table.column_groups == ["tabletop_object", "tabletop_goal"]  # the paper's order
     for row, algo in zip(table.cells, table.row_labels):
         for j, (benchmark, metric) in enumerate(table.columns):
             values = [synthetic_results(algo, s, benchmark)["metrics"][metric] for s in range(3)]

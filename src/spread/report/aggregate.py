@@ -154,6 +154,16 @@ def variant_label(algo: str, diff: dict[str, Any]) -> str:
 PAPER_METHOD_ORDER = ("sequential", "ewc", "er", "packnet", "m2distill", "spread")
 
 
+# The paper's Table I column order; other suites follow alphabetically, each family together.
+PAPER_SUITE_ORDER = ("object", "goal", "spatial")
+
+
+def benchmark_sort_key(benchmark: str) -> tuple[str, int, str]:
+    family, _, suite = benchmark.rpartition("_")
+    position = PAPER_SUITE_ORDER.index(suite) if suite in PAPER_SUITE_ORDER else len(PAPER_SUITE_ORDER)
+    return (family, position, benchmark)
+
+
 def method_sort_key(label: str) -> tuple[int, str]:
     algo = label.split(" ", 1)[0].lower()
     position = PAPER_METHOD_ORDER.index(algo) if algo in PAPER_METHOD_ORDER else len(PAPER_METHOD_ORDER)
@@ -198,7 +208,7 @@ class ReportGroup:
 
     @property
     def benchmarks(self) -> list[str]:
-        return sorted({v.benchmark for v in self.variants})
+        return sorted({v.benchmark for v in self.variants}, key=benchmark_sort_key)
 
     def main_variants(self) -> list[Variant]:
         """Rows of Table I: each method's default variant (or every variant when no default is known)."""
