@@ -20,7 +20,7 @@ score of the checkpoint that was kept. The selection replay can only match where
 end-of-task step leaves the policy as selected: EWC's Fisher pass runs in training mode and moves
 BatchNorm statistics. A replay runs on the CPU with the run's worker count (``eval.n_envs``);
 it is exact for a run trained on the CPU (checked on grid 4), not promised for one trained on a GPU.
-PackNet is refused: it evaluates each task with a weight mask that the saved policy does not hold.
+A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from spread.algos import build_method
 from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner, evaluate
 from spread.training.checkpoint import load_policy
@@ -65,11 +66,12 @@ def main() -> None:
         saved = sorted(d.name for d in (args.run_dir / "policies").glob("stage_*"))
         listed = ", ".join(saved) or "none"
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
-    if results["algo"] == "packnet":
-        parser.error(
-            "PackNet evaluates each task with its own weight mask, which the saved policy does not hold"
-        )
     cfg = load_run_config(args.run_dir)
+    if build_method(cfg.algo).adapts_policy_per_task:
+        parser.error(
+            f"{cfg.algo.name} evaluates each task with its own version of the policy (PackNet: a weight "
+            "mask), which the saved policy does not hold"
+        )
     bench = get_benchmark(results["benchmark"])
     learnt = [k for stage in results["stages"][: args.stage + 1] for k in stage]
     order = results["task_order"]

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from spread.algos import TrainContext, build_method
+from spread.algos import TrainContext, build_method, method_names
 from spread.algos.parts import FeatureDistillation, Teacher
 from spread.data.dataset import SequenceDataset, to_policy_batch
 from spread.losses import feature_l2_distillation, latents_to_matrix, subspace_distillation
 from spread.models import ResNetTPolicy
-from spread.training.config import apply_overrides, make_preset
+from spread.training.config import AlgoConfig, apply_overrides, make_preset
 from spread.training.trainer import build_policy_config
 
 torch.set_num_threads(1)
@@ -292,3 +292,9 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
     assert set(config.ALGO_NAMES) == files
     with pytest.raises(config.ConfigError, match="algo.name"):
         config.validate(config.make_preset("smoke", "tabletop_object", "no_such_method"))
+
+
+def test_only_packnet_adapts_the_policy_per_task_at_evaluation():
+    """Tools that evaluate a saved policy (report videos, probe_policy) refuse such a method."""
+    adapting = {name for name in method_names() if build_method(AlgoConfig(name=name)).adapts_policy_per_task}
+    assert adapting == {"packnet"}

@@ -116,6 +116,9 @@ def test_probe_policy_reproduce_replays_the_success_matrix_row_and_the_selection
 
 def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, tmp_path):
     run_dir, _ = copy_run(grid, "er", tmp_path, algo="packnet")
+    config = json.loads((run_dir / "config.json").read_text())
+    config["algo"]["name"] = "packnet"  # the run's own config says which method it is
+    (run_dir / "config.json").write_text(json.dumps(config))
     result = subprocess.run(
         [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1"],
         capture_output=True,

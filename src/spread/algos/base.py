@@ -94,6 +94,15 @@ class Method:
     def needs_teacher(self) -> bool:
         return any(p.needs_teacher for p in self.parts)
 
+    @property
+    def adapts_policy_per_task(self) -> bool:
+        """Whether a part changes the policy per task at evaluation (PackNet's weight masks).
+
+        Then the policy saved after a stage is not what each task was evaluated with, and tools
+        that evaluate saved policies (report videos, ``experiments/probe_policy.py``) refuse it.
+        """
+        return any(type(p).eval_policy is not Part.eval_policy for p in self.parts)
+
     def start_task(self, ctx: TrainContext) -> None:
         for part in self.parts:
             part.start_task(ctx)

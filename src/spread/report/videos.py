@@ -21,6 +21,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     """Film every task for each variant; return notes (what was written, what was not and why)."""
     import torch
 
+    from spread.algos import build_method
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, evaluate, save_video
     from spread.training.checkpoint import load_policy
@@ -36,11 +37,11 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
             notes.append(f"videos not available for {variant.label} on {variant.benchmark}: {run.run_dir} "
                          "has no saved final policy (policies/stage_*) or config.json")  # fmt: skip
             continue
-        if variant.algo == "packnet":
-            notes.append(f"videos not available for {variant.label}: PackNet evaluates each task with "
-                         "its own weight mask, which the saved deployable policy does not hold")  # fmt: skip
-            continue
         cfg = load_run_config(run.run_dir)
+        if build_method(cfg.algo).adapts_policy_per_task:
+            why = "it evaluates each task with its own version of the policy (PackNet: a weight mask)"
+            notes.append(f"videos not available for {variant.label}: {why}, which the saved one lacks")
+            continue
         bench = get_benchmark(run.benchmark)
         policy = load_policy(policy_dir)
         embeddings = task_embeddings(cfg, bench, run.task_order)
