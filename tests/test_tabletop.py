@@ -154,9 +154,32 @@ def test_actions_move_joints_and_close_gripper(benches):
     np.testing.assert_allclose(obs["joint_states"], env.normalized_joints(), atol=1e-6)
     assert np.all(np.abs(obs["joint_states"]) <= 1.0)
     np.testing.assert_allclose(obs["gripper_states"], 1.0, atol=2e-3 / FINGER_OPEN)  # fully open
-    for _ in range(5):
+    for _ in range(10):  # 8 steps from open to closed, then the fingers settle
         obs, *_ = env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
     assert np.all(obs["gripper_states"] < 0.003 / FINGER_OPEN)  # closed on nothing
+    env.close()
+
+
+def test_gripper_integrates_the_sign_of_its_command(benches):
+    """robosuite's Panda gripper: only the sign counts, 0.25 of the range per step, 0 holds."""
+    env = benches["tabletop_object"].make_env(0, image_size=SMALL)
+
+    def closure_after(commands):
+        env.reset(options={"init_state": 0})
+        for g in commands:
+            env.step(np.array([0, 0, 0, 0, 0, 0, g]))
+        return 1.0 - 2.0 * env.data.ctrl[4] / FINGER_OPEN  # the finger set-point, -1 open .. +1 closed
+
+    assert closure_after([]) == pytest.approx(-1.0)
+    assert closure_after([1.0] * 2) == pytest.approx(-0.5)
+    assert closure_after([0.05] * 2) == pytest.approx(-0.5)  # the magnitude is ignored
+    assert closure_after([1.0] * 2 + [0.0] * 3) == pytest.approx(-0.5)  # 0 holds
+    assert closure_after([1.0] * 12) == pytest.approx(1.0)  # saturates
+    # a one-step flicker to "open" while closed moves the set-point by an eighth of the travel
+    assert closure_after([1.0] * 12 + [-1.0]) == pytest.approx(0.75)
+    state = env.get_state()  # the set-point is in ctrl, so a saved state restores it
+    env.reset(options={"state": state})
+    assert 1.0 - 2.0 * env.data.ctrl[4] / FINGER_OPEN == pytest.approx(0.75)
     env.close()
 
 

@@ -24,7 +24,8 @@ from spread.benchmarks.base import Benchmark, TaskSpec  # noqa: E402
 from spread.benchmarks.tabletop.tasks import SUITES, TaskDef  # noqa: E402
 
 # 2: joint/gripper states scaled to their limits; LIBERO-like small placement regions
-VERSION = "2"
+# 3: the gripper integrates the sign of its command, as robosuite's Panda gripper does
+VERSION = "3"
 N_EVAL_INIT_STATES = 50
 BASE_SEED = 20260314
 # each (suite, task, split, index) gets its own seed sequence, so splits can never share a draw

@@ -3,7 +3,9 @@
 Actions (7,) in [-1, 1] as in LIBERO: (dx, dy, dz, droll, dpitch, dyaw, gripper). Position deltas
 move the arm joints' position set-points by up to ``POS_STEP`` metres per step, ``dyaw`` turns
 the wrist by up to ``YAW_STEP`` radians; roll and pitch are ignored (the gantry has no such
-joints). Gripper: -1 fully open, +1 fully closed, values between give intermediate set-points.
+joints). Gripper as robosuite's (LIBERO's) Panda gripper: the sign of the command moves the finger
+set-point towards closed (+) or open (-) by ``GRIPPER_SPEED`` of its [-1, 1] range per step
+(open to closed in 8 steps), and 0 holds it.
 
 Flat simulator state (``get_state`` / ``set_state`` / init states): ``[time, qpos, qvel, ctrl]``
 in float64 — ctrl holds the actuator set-points, i.e. the controller's whole memory.
@@ -36,6 +38,10 @@ POS_STEP = 0.015  # metres of set-point motion per step at |action| = 1 (0.3 m/s
 YAW_STEP = 0.15  # radians per step at |action| = 1
 # how far a set-point may lead the joint: bounds the push when the gripper is blocked
 MAX_LEAD = 0.03
+# robosuite's Panda gripper: sign(command) * 0.01 per 2 ms physics step = 0.25 per 20 Hz step.
+# A one-step flicker of a sampled command (a GMM policy's) barely moves the fingers, where a
+# set-point following the command's value dropped what they held (docs/tabletop.md, version 3)
+GRIPPER_SPEED = 0.25
 CAMERAS = ("agentview", "eye_in_hand")
 
 
@@ -257,8 +263,12 @@ class TabletopEnv(gym.Env):
         lead = np.array([MAX_LEAD, MAX_LEAD, MAX_LEAD, 3 * YAW_STEP])
         target = np.clip(target, q - lead, q + lead)
         d.ctrl[:4] = np.clip(target, self._arm_range[:, 0], self._arm_range[:, 1])
-        d.ctrl[4:6] = FINGER_OPEN * (1.0 - a[6]) / 2.0
+        # the finger set-point is the gripper's memory (in ctrl, so in the state): -1 open .. +1 closed
+        closure = 1.0 - 2.0 * d.ctrl[4] / FINGER_OPEN
+        per_substep = GRIPPER_SPEED / N_SUBSTEPS * np.sign(a[6])
         for _ in range(N_SUBSTEPS):
+            closure = min(max(closure + per_substep, -1.0), 1.0)
+            d.ctrl[4:6] = FINGER_OPEN * (1.0 - closure) / 2.0
             mujoco.mj_step(self.model, d)
         self._steps += 1
         success = self.success()

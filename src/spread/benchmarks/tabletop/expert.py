@@ -16,7 +16,9 @@ from spread.benchmarks.tabletop.tasks import TaskDef
 
 PAD_HALF_Z = FINGER_PAD_HALF[2]
 PUSH_Z = PAD_HALF_Z + 0.006  # grasp-point height for pushing: finger tips just off the table
-PUSH_GRIPPER = 0.3  # fingers part-closed for pushing: a pusher face a little narrower than a cube
+# fingers closed for pushing: the gripper integrates the sign of its command (robosuite's), so a
+# part-closed posture would need a held 0, which a sampled policy command never is
+PUSH_GRIPPER = 1.0
 
 
 def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
@@ -59,7 +61,7 @@ class ScriptedExpert:
         self.noise = r.uniform(0.03, 0.12)
         self.grasp_offset = r.uniform(-0.004, 0.004, 2)
         self.place_offset = r.uniform(-1.0, 1.0, 2)  # scaled per receptacle in _place_target
-        self.close_steps = int(r.integers(5, 9))
+        self.close_steps = int(r.integers(9, 13))  # the fingers take 8 steps from open to closed
         self.grasp_yaw = None  # chosen when an approach starts
         self.push_start = None  # likewise: where behind the object a push starts
         self.stall, self.last_z = 0, np.inf  # descent progress, to notice a blocked finger
@@ -204,7 +206,7 @@ class ScriptedExpert:
             return self._move(env, np.array([xy[0], xy[1], release_z]), yaw_err, gripper=1.0, speed=0.6)
         if self.phase == "release":
             self.timer += 1
-            if self.timer >= 4:
+            if self.timer >= 8:  # fully open before moving away
                 self.phase = "retreat"
             return self._move(env, ee, gripper=-1.0)
         # retreat: up and away; if the object did not end up at the goal, try again
@@ -242,7 +244,7 @@ class ScriptedExpert:
         to_goal = centre - pos[:2]
         dist = float(np.linalg.norm(to_goal))
         direction = to_goal / max(dist, 1e-6)
-        # fingers part open and spread across the push direction: a broad, stable pusher face
+        # closed fingers turned across the push direction: the pusher face is both pads side by side
         yaw_err = _wrap(np.arctan2(direction[1], direction[0]) - env.ee_yaw, np.pi)
         contact = FINGER_PAD_HALF[0] + obj.radius + 0.004
         push_z = PUSH_Z
