@@ -164,11 +164,14 @@ def test_gripper_integrates_the_sign_of_its_command(benches):
     """robosuite's Panda gripper: only the sign counts, 0.25 of the range per step, 0 holds."""
     env = benches["tabletop_object"].make_env(0, image_size=SMALL)
 
+    def closure():  # the finger set-point, -1 open .. +1 closed
+        return 1.0 - 2.0 * env.data.ctrl[4] / FINGER_OPEN
+
     def closure_after(commands):
         env.reset(options={"init_state": 0})
         for g in commands:
             env.step(np.array([0, 0, 0, 0, 0, 0, g]))
-        return 1.0 - 2.0 * env.data.ctrl[4] / FINGER_OPEN  # the finger set-point, -1 open .. +1 closed
+        return closure()
 
     assert closure_after([]) == pytest.approx(-1.0)
     assert closure_after([1.0] * 2) == pytest.approx(-0.5)
@@ -179,7 +182,7 @@ def test_gripper_integrates_the_sign_of_its_command(benches):
     assert closure_after([1.0] * 12 + [-1.0]) == pytest.approx(0.75)
     state = env.get_state()  # the set-point is in ctrl, so a saved state restores it
     env.reset(options={"state": state})
-    assert 1.0 - 2.0 * env.data.ctrl[4] / FINGER_OPEN == pytest.approx(0.75)
+    assert closure() == pytest.approx(0.75)
     env.close()
 
 
