@@ -57,6 +57,8 @@ def test_overrides_are_parsed_to_the_field_type():
         ("protocol.n_pretrain=3", "pretrain-then-sequential"),
         ("device.device=tpu", "choose from auto, cpu, cuda"),
         ("train.lr=nan", "train.lr=nan is out of range"),
+        ("train.warmup_steps=-1", r"train.warmup_steps=-1 is out of range; valid range \[0"),
+        ("train.lr_min=0.5", "train.lr_min=0.5 is above train.lr=.*must not exceed lr"),
     ],
 )
 def test_bad_values_are_refused_with_the_key_named(override, message):

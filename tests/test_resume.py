@@ -24,6 +24,7 @@ def train_command(out, demo_dir):
         "--seed", "0", "--out", str(out), "--preset", "smoke", f"data.demo_dir={demo_dir}",
         "train.deterministic=true", "device.device=cpu", "device.num_threads=1",
         "train.n_epochs=2", "train.max_steps_per_epoch=4",
+        "train.warmup_steps=6",  # the lr warm-up runs into epoch 2, so a kill lands inside it
     ]  # fmt: skip
 
 

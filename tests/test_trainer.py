@@ -154,6 +154,25 @@ def test_nan_loss_stops_with_step_task_and_term_named(tmp_path, demo_dir, monkey
     assert (out / "checkpoints" / "latest.json").is_file()
 
 
+def test_every_task_restarts_the_lr_warmup(tmp_path, demo_dir):
+    from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+    from test_schedule import reference_rate
+
+    seen = []
+    hook = register_optimizer_step_pre_hook(
+        lambda optimizer, args, kwargs: seen.append(optimizer.param_groups[0]["lr"])
+    )
+    try:
+        overrides = ["train.n_epochs=2", "train.max_steps_per_epoch=3", "train.warmup_steps=4",
+                     "protocol.n_tasks=2", "train.lr=0.002", "train.lr_min=0.0002"]  # fmt: skip
+        smoke("sequential", tmp_path / "run", demo_dir, *overrides)
+    finally:
+        hook.remove()
+    one_task = [reference_rate(k, k // 3, 2, 0.002, 0.0002, 4) for k in range(6)]
+    assert seen == pytest.approx(one_task + one_task, rel=1e-12)
+
+
 def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
     from spread.cli import main
 

@@ -77,6 +77,7 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     lr_min: float = 1e-5  # cosine annealing floor
+    warmup_steps: int = 0  # linear lr warm-up over each task's first optimizer steps (0 = none, LIBERO)
     grad_clip: float = 100.0  # 0 = no clipping
     augment: bool = True  # random 8-px translation + batch colour jitter
     translation: int = 8
@@ -384,6 +385,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("algo.rank", cfg.algo.rank),
         ("algo.n_memories", cfg.algo.n_memories),
         ("train.max_steps_per_epoch", cfg.train.max_steps_per_epoch),
+        ("train.warmup_steps", cfg.train.warmup_steps),
         ("train.translation", cfg.train.translation),
         ("eval.max_steps", cfg.eval.max_steps),
         ("eval.n_envs", cfg.eval.n_envs),
@@ -408,6 +410,11 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     ):
         _check_range(key, value, 1)
     _check_range("train.lr", cfg.train.lr, 0, low_open=True)
+    if cfg.train.lr_min > cfg.train.lr:
+        raise ConfigError(
+            f"train.lr_min={cfg.train.lr_min} is above train.lr={cfg.train.lr}; the cosine schedule "
+            "anneals from lr down to lr_min, so lr_min must not exceed lr"
+        )
     _check_range("algo.ewc_gamma", cfg.algo.ewc_gamma, 0, 1)
     _check_range("algo.prune_fraction", cfg.algo.prune_fraction, 0, 1, low_open=True)
     if cfg.algo.prune_fraction >= 1:

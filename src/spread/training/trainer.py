@@ -10,7 +10,7 @@ together under ``pretrain-then-sequential``; every task at once for ``multitask`
   3. reload the best policy, ``method.end_task`` (memory, Fisher, teacher, PackNet prune+finetune);
   4. evaluate every task seen so far on the official init states: the stage's success-matrix rows.
 
-A checkpoint (policy, optimizer, scheduler, method state, RNG states, results so far) is written
+A checkpoint (policy, optimizer, lr schedule, method state, RNG states, results so far) is written
 after the epoch-0 evaluation, after every epoch and after every stage; ``results.json`` after every
 evaluation. A run started again with the same command resumes from the newest checkpoint and,
 in deterministic CPU mode, ends with the same results (timings aside) as an uninterrupted run.
@@ -36,6 +36,7 @@ from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
+from spread.training.schedule import TaskSchedule
 
 SCHEMA_VERSION = 1
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
@@ -428,7 +429,7 @@ class Trainer:
         for windows in self.stream.epoch(self.cfg.train.max_steps_per_epoch):
             yield self.augmenter(to_policy_batch(dataset.gather(windows), self.device))
 
-    def train_epoch(self, optimizer, epoch: int) -> dict[str, float]:
+    def train_epoch(self, optimizer, schedule: TaskSchedule, epoch: int) -> dict[str, float]:
         cfg, ctx, policy = self.cfg, self.ctx, self.policy
         dataset = self.stage_dataset(ctx.stage)
         self.stream.n_windows = len(dataset)
@@ -462,6 +463,7 @@ class Trainer:
             if cfg.train.grad_clip:
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.train.grad_clip)
             optimizer.step()
+            schedule.after_optimizer_step()
             self.method.after_step(ctx)
             for name, value in terms.items():
                 sums[name] = sums.get(name, 0.0) + float(value.detach())
@@ -475,32 +477,31 @@ class Trainer:
     def _make_optimizer(self, n_epochs: int):
         t = self.cfg.train
         optimizer = torch.optim.AdamW(self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay)
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=n_epochs, eta_min=t.lr_min)
-        return optimizer, scheduler
+        return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, t.warmup_steps)
 
     def _finetune(self, n_epochs: int) -> None:
         """PackNet's post-prune finetuning: fresh optimizer, best-by-evaluation, not in the curves."""
         stage = self.ctx.stage
-        optimizer, scheduler = self._make_optimizer(self.cfg.train.n_epochs)
+        optimizer, schedule = self._make_optimizer(self.cfg.train.n_epochs)
         best_score = self._selection_eval(stage, 0, record=False, phase=1)
         best_state = copy.deepcopy(self.policy.state_dict())
         for epoch in range(1, n_epochs + 1):
-            self.train_epoch(optimizer, epoch)
+            self.train_epoch(optimizer, schedule, epoch)
             if epoch % self.cfg.eval.every == 0:
                 score = self._selection_eval(stage, epoch, record=False, phase=1)
                 if score > best_score:
                     best_score, best_state = score, copy.deepcopy(self.policy.state_dict())
-            scheduler.step()
+            schedule.after_epoch()
         self.policy.load_state_dict(best_state)
 
     # -- checkpoints ------------------------------------------------------------------------
-    def _checkpoint(self, progress: dict, optimizer=None, scheduler=None, best_state=None) -> None:
+    def _checkpoint(self, progress: dict, optimizer=None, schedule=None, best_state=None) -> None:
         state = {
             "progress": progress,
             "results": self.results,
             "method": self.method.state_dict(),
             "optimizer": optimizer.state_dict() if optimizer is not None else None,
-            "scheduler": scheduler.state_dict() if scheduler is not None else None,
+            "scheduler": schedule.state_dict() if schedule is not None else None,
             "best_policy": best_state,
             "rng": rng_state(),
             "stream": self.stream.state_dict(),
@@ -559,7 +560,7 @@ class Trainer:
     def _run_stage(self, stage: int, progress: dict | None, state: dict | None) -> None:
         cfg = self.cfg
         n_epochs = cfg.train.n_epochs
-        optimizer, scheduler = self._make_optimizer(n_epochs)
+        optimizer, schedule = self._make_optimizer(n_epochs)
         stage_start = time.perf_counter()
         if progress is None or progress["epoch"] < 0:
             self.method.start_task(self.ctx)
@@ -567,17 +568,17 @@ class Trainer:
             best_epoch, best_state = 0, copy.deepcopy(self.policy.state_dict())
             first_epoch = 1
             progress = {"stage": stage, "epoch": 0, "best_score": best_score, "best_epoch": 0}
-            self._checkpoint(progress, optimizer, scheduler, best_state)
+            self._checkpoint(progress, optimizer, schedule, best_state)
         else:
             optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
+            schedule.load_state_dict(state["scheduler"])
             best_state = {k: v.to(self.device) for k, v in state["best_policy"].items()}
             best_score, best_epoch = progress["best_score"], progress["best_epoch"]
             first_epoch = progress["epoch"] + 1
         losses = self.results["losses"].setdefault(str(stage), {})
         epochs = range(first_epoch, n_epochs + 1)
         for epoch in self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}"):
-            means = self.train_epoch(optimizer, epoch)
+            means = self.train_epoch(optimizer, schedule, epoch)
             for name, value in means.items():
                 losses.setdefault(name, []).append(value)
                 self.logger.scalar(f"loss/{name}", value, epoch, stage)
@@ -586,9 +587,9 @@ class Trainer:
                 if score > best_score:
                     best_score, best_epoch = score, epoch
                     best_state = copy.deepcopy(self.policy.state_dict())
-            scheduler.step()
+            schedule.after_epoch()
             progress = {"stage": stage, "epoch": epoch, "best_score": best_score, "best_epoch": best_epoch}
-            self._checkpoint(progress, optimizer, scheduler, best_state)
+            self._checkpoint(progress, optimizer, schedule, best_state)
         self._end_stage(stage, best_state, best_epoch)
         self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
 
