@@ -24,7 +24,8 @@ def train_command(out, demo_dir):
         "--seed", "0", "--out", str(out), "--preset", "smoke", f"data.demo_dir={demo_dir}",
         "train.deterministic=true", "device.device=cpu", "device.num_threads=1",
         "train.n_epochs=2", "train.max_steps_per_epoch=4",
-        "train.warmup_steps=6",  # the lr warm-up runs into epoch 2, so a kill lands inside it
+        # the lr warm-up runs into each stage's epoch 2, so both kills land inside it
+        "train.warmup_steps=6", "train.warmup_first_stage=true",
     ]  # fmt: skip
 
 

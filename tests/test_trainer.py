@@ -154,7 +154,8 @@ def test_nan_loss_stops_with_step_task_and_term_named(tmp_path, demo_dir, monkey
     assert (out / "checkpoints" / "latest.json").is_file()
 
 
-def test_every_task_restarts_the_lr_warmup(tmp_path, demo_dir):
+@pytest.mark.parametrize("first_stage", [False, True])
+def test_every_trained_policy_restarts_the_lr_warmup(tmp_path, demo_dir, first_stage):
     from torch.optim.optimizer import register_optimizer_step_pre_hook
 
     from test_schedule import reference_rate
@@ -165,12 +166,14 @@ def test_every_task_restarts_the_lr_warmup(tmp_path, demo_dir):
     )
     try:
         overrides = ["train.n_epochs=2", "train.max_steps_per_epoch=3", "train.warmup_steps=4",
-                     "protocol.n_tasks=2", "train.lr=0.002", "train.lr_min=0.0002"]  # fmt: skip
+                     "protocol.n_tasks=2", "train.lr=0.002", "train.lr_min=0.0002",
+                     f"train.warmup_first_stage={first_stage}"]  # fmt: skip
         smoke("sequential", tmp_path / "run", demo_dir, *overrides)
     finally:
         hook.remove()
-    one_task = [reference_rate(k, k // 3, 2, 0.002, 0.0002, 4) for k in range(6)]
-    assert seen == pytest.approx(one_task + one_task, rel=1e-12)
+    warmed = [reference_rate(k, k // 3, 2, 0.002, 0.0002, 4) for k in range(6)]
+    fresh = warmed if first_stage else [reference_rate(k, k // 3, 2, 0.002, 0.0002, 0) for k in range(6)]
+    assert seen == pytest.approx(fresh + warmed, rel=1e-12)
 
 
 def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):

@@ -77,7 +77,10 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     lr_min: float = 1e-5  # cosine annealing floor
-    warmup_steps: int = 0  # linear lr warm-up over each task's first optimizer steps (0 = none, LIBERO)
+    # linear lr warm-up over the first optimizer steps of every stage that starts from a trained
+    # policy (0 = none, LIBERO); the first stage's policy is fresh and is warmed up only on request
+    warmup_steps: int = 0
+    warmup_first_stage: bool = False
     grad_clip: float = 100.0  # 0 = no clipping
     augment: bool = True  # random 8-px translation + batch colour jitter
     translation: int = 8
@@ -206,6 +209,10 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.train.n_epochs = 25
         cfg.train.lr = 3e-3
         cfg.train.lr_min = 3e-4
+        # a one-pass warm-up for every task after the first: without it, 2 of 6 random streams never
+        # learnt a new task from a trained policy (0/20 at every evaluation), with it 0 of 8 did;
+        # from scratch it cost the first task (best epoch 0.78 against 0.92), so stage 0 skips it
+        cfg.train.warmup_steps = 100
         cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
         # sample the GMM's modes with a small fixed std when acting (robomimic's low-noise
         # evaluation): Sequential's fresh-task success 0.87 against 0.60 with full sampling

@@ -5,7 +5,9 @@ LIBERO's schedule. The warm-up scales it by ``(k + 1) / warmup_steps`` for the t
 ``warmup_steps`` optimizer steps (k = 0, 1, ...): every task starts a fresh AdamW, whose first
 updates move every weight by about the learning rate whatever the gradient's size, and on a
 policy already trained on earlier tasks that first jolt can land it where the new task is never
-learnt (docs/training.md, "How quick was sized").
+learnt. The trainer leaves the first stage, whose policy is fresh, unwarmed unless asked
+(``train.warmup_first_stage``): there the large first steps helped (docs/training.md, "How
+quick was sized", item 12).
 
 The rate is written in closed form from (epoch, step), so a resumed schedule is exactly the
 uninterrupted one.

@@ -474,10 +474,11 @@ class Trainer:
         timings["steps"] += n_steps
         return {name: value / max(n_steps, 1) for name, value in sums.items()}
 
-    def _make_optimizer(self, n_epochs: int):
+    def _make_optimizer(self, n_epochs: int, fresh_policy: bool = False):
         t = self.cfg.train
         optimizer = torch.optim.AdamW(self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay)
-        return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, t.warmup_steps)
+        warmup = 0 if (fresh_policy and not t.warmup_first_stage) else t.warmup_steps
+        return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, warmup)
 
     def _finetune(self, n_epochs: int) -> None:
         """PackNet's post-prune finetuning: fresh optimizer, best-by-evaluation, not in the curves."""
@@ -560,7 +561,7 @@ class Trainer:
     def _run_stage(self, stage: int, progress: dict | None, state: dict | None) -> None:
         cfg = self.cfg
         n_epochs = cfg.train.n_epochs
-        optimizer, schedule = self._make_optimizer(n_epochs)
+        optimizer, schedule = self._make_optimizer(n_epochs, fresh_policy=stage == 0)
         stage_start = time.perf_counter()
         if progress is None or progress["epoch"] < 0:
             self.method.start_task(self.ctx)
