@@ -146,3 +146,37 @@ def test_probe_policy_names_a_missing_run_or_stage(grid, where, stage, message):
     )
     assert result.returncode == 2 and message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def retrain(run_dir, out, *args):
+    return subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "retrain_stage.py"), str(run_dir), "1", str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_retrain_stage_trains_from_the_saved_policy_and_scores_every_epoch(grid, tmp_path):
+    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    out = tmp_path / "retrained"
+    runs = [retrain(run_dir, out, "--seed", "7", "--every", "1", "train.warmup_steps=2") for _ in range(2)]
+    assert all(result.returncode == 0 for result in runs), runs[0].stderr
+    scores = json.loads((out / "scores.json").read_text())
+    assert scores["seed"] == 7 and scores["overrides"] == ["train.warmup_steps=2"] and scores["epochs"] == [1]
+    assert 0.0 <= scores["success"][0] <= 1.0
+    assert runs[0].stdout == runs[1].stdout  # a rerun into the same folder replaces it, same stream
+    assert f"stage 1 seed 7 epoch 1: success {scores['success'][0]:.2f}" in runs[0].stdout
+
+
+@pytest.mark.parametrize(
+    "where, args, message",
+    [
+        ("er", [], "is a er run; only Sequential runs"),
+        ("sequential", ["train.warmup_step=3"], "train.warmup_step"),
+        ("missing", [], "must be a run folder"),
+    ],
+)
+def test_retrain_stage_refuses_what_it_cannot_retrain(grid, tmp_path, where, args, message):
+    result = retrain(grid / "tabletop_object" / where / "default" / "seed0", tmp_path / "out", *args)
+    assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
