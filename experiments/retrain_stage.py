@@ -24,7 +24,7 @@ from pathlib import Path
 
 from spread.training.checkpoint import atomic_write_json, load_policy_state
 from spread.training.config import ConfigError, apply_overrides
-from spread.training.trainer import Trainer, load_run_config, selection_eval_seed
+from spread.training.trainer import RunFolderError, Trainer, load_run_config, selection_eval_seed
 
 
 def main() -> None:
@@ -56,8 +56,11 @@ def main() -> None:
     if (args.out / "scores.json").is_file():
         shutil.rmtree(args.out)  # an earlier retraining's folder: this one replaces it
 
-    trainer = Trainer(cfg, args.out)
-    trainer._build()  # the run's data, policy, streams and method, without starting a run
+    try:
+        trainer = Trainer(cfg, args.out)
+        trainer._build()  # the run's data, policy, streams and method, without starting a run
+    except (ConfigError, RunFolderError) as error:
+        parser.error(str(error))
     trainer.results = trainer._new_results()
     if not 0 <= args.stage < len(trainer.stages) or len(trainer.stages[args.stage]) != 1:
         parser.error(f"stage {args.stage} is not a one-task stage of this run ({len(trainer.stages)} stages)")

@@ -180,3 +180,12 @@ def test_retrain_stage_trains_from_the_saved_policy_and_scores_every_epoch(grid,
 def test_retrain_stage_refuses_what_it_cannot_retrain(grid, tmp_path, where, args, message):
     result = retrain(grid / "tabletop_object" / where / "default" / "seed0", tmp_path / "out", *args)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_retrain_stage_leaves_a_run_folder_given_as_out_alone(grid, tmp_path):
+    other, _ = copy_run(grid, "er", tmp_path)
+    before = sorted(p.relative_to(other) for p in other.rglob("*"))
+    result = retrain(grid / "tabletop_object" / "sequential" / "default" / "seed0", other)
+    assert result.returncode == 2 and "another configuration" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert sorted(p.relative_to(other) for p in other.rglob("*")) == before
