@@ -17,9 +17,10 @@ in "left"/"right of the plate", so the off-diagonal entries there are "did it pi
 ``--reproduce``: replays the trainer's own evaluations of the saved policy with the trainer's seeds
 and init states: the success-matrix row of STAGE (exit 1 when an entry differs) and the selection
 score of the checkpoint that was kept. The selection replay can only match where the method's
-end-of-task step leaves the policy as selected: EWC's Fisher pass runs in training mode and moves
-BatchNorm statistics. A replay runs on the CPU with the run's worker count (``eval.n_envs``);
-it is exact for a run trained on the CPU (checked on grid 4), not promised for one trained on a GPU.
+end-of-task step leaves the policy as selected: before EWC's Fisher pass restored the BatchNorm
+statistics it moved (December 2026), it did not. A replay runs on the CPU with the run's worker
+count (``eval.n_envs``); it is exact for a run trained on the CPU (checked on grid 4), not promised
+for one trained on a GPU.
 A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused.
 """
 

@@ -185,10 +185,16 @@ def test_ewc_online_fisher_matches_a_manual_computation():
     policy.train()
     torch.manual_seed(5)
     first = manual_fisher()
+    selected = {k: v.clone() for k, v in policy.state_dict().items()}
     torch.manual_seed(5)  # dropout draws identical to the manual pass
     method.end_task(ctx)
     ewc = method.parts[0]
     torch.testing.assert_close(ewc.fisher, first)
+    # the train-mode pass leaves the policy as selected, BatchNorm running statistics included
+    after = policy.state_dict()
+    assert any("running_var" in k for k in after)
+    for key, value in selected.items():
+        assert torch.equal(after[key], value), key
     anchor = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
     torch.testing.assert_close(ewc.anchor, anchor)
     ctx.stage = 1

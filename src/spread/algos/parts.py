@@ -164,6 +164,11 @@ class OnlineEWC(Part):
 
     F_new is the mean over one pass of the stage's batches of the squared gradient of the batch's
     mean log-likelihood (LIBERO's ``ewc.py``); theta* is the parameter vector at the stage's end.
+
+    The pass runs in training mode, as LIBERO's, but unlike LIBERO it then restores the policy's
+    buffers: the pass would otherwise replace the BatchNorm running statistics of the selected
+    policy, and the success matrix would score a policy no evaluation selected (measured: a
+    selected 0.75 re-scored 0.00 after LIBERO's pass; docs/report.md, grid 6).
     """
 
     def __init__(self, ewc_lambda: float, gamma: float):
@@ -179,6 +184,7 @@ class OnlineEWC(Part):
 
     def end_task(self, ctx: TrainContext) -> None:
         policy = ctx.policy
+        buffers = {name: buffer.clone() for name, buffer in policy.named_buffers()}
         policy.train()
         fisher = torch.zeros_like(_flat_params(policy))
         n_batches = 0
@@ -193,6 +199,9 @@ class OnlineEWC(Part):
             fisher += torch.cat(grads).square()
             n_batches += 1
         policy.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            for name, buffer in policy.named_buffers():
+                buffer.copy_(buffers[name])
         fisher /= max(n_batches, 1)
         self.fisher = fisher if self.fisher is None else self.gamma * self.fisher + fisher
         self.anchor = _flat_params(policy).detach().clone()
