@@ -150,6 +150,25 @@ def test_best_bold_second_underlined_in_each_metric_direction(runs_root: Path) -
     assert "tabletop\\_object" in tex
 
 
+def test_cells_of_one_seed_show_no_error_and_latex_parentheses_balance(tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    for seed in range(2):
+        write_run(root, synthetic_results("er", seed))
+    write_run(root, synthetic_results("sequential", 0))
+    table = main_table(group_runs(load_runs([root]).runs, default_config=default_config)[0])
+    md, tex = to_markdown(table), to_latex(table)
+    rows = {line.split(" | ")[0][2:]: line for line in md.splitlines() if line.startswith("| ")}
+    er_row, sequential_row = rows["er"], rows["sequential"]
+    assert "±" in er_row and "(n=" not in er_row  # two seeds: the common count
+    assert "±" not in sequential_row and sequential_row.count("(n=1)") == 3  # one seed: its value alone
+    sequential_tex = next(line for line in tex.splitlines() if line.startswith("sequential &"))
+    assert r"\pm" not in sequential_tex and "(n=1)" in sequential_tex
+    er_tex = next(line for line in tex.splitlines() if line.startswith("er &"))
+    assert er_tex.count(r"($\pm$") == 3
+    for line in (sequential_tex, er_tex):
+        assert line.count("(") == line.count(")"), line
+
+
 def test_protocols_and_model_selection_never_averaged_together(tmp_path: Path) -> None:
     root = tmp_path / "runs"
     for seed in range(2):
@@ -278,9 +297,13 @@ def test_no_results_and_missing_path_are_clear_errors(tmp_path: Path) -> None:
         load_runs([tmp_path / "nope"])
 
 
-def test_running_runs_are_marked_and_not_averaged(runs_root: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("layout", ["rows to come null", "rows to come absent"])
+def test_running_runs_are_marked_and_not_averaged(runs_root: Path, tmp_path: Path, layout: str) -> None:
     partial = synthetic_results("er", 3, status="running")
-    partial["success_matrix"] = partial["success_matrix"][:2]
+    if layout == "rows to come null":  # as the trainer writes a run in progress
+        partial["success_matrix"][2:] = [[None] * 4 for _ in range(2)]
+    else:
+        partial["success_matrix"] = partial["success_matrix"][:2]
     partial.pop("metrics")
     write_run(runs_root, partial)
     report = build_report([runs_root], tmp_path / "r", figures=False, default_config=default_config)
@@ -289,6 +312,14 @@ def test_running_runs_are_marked_and_not_averaged(runs_root: Path, tmp_path: Pat
     )
     assert er.seeds == [0, 1, 2] and len(er.incomplete) == 1
     assert "still running" in report.index.read_text() and "2 of 4 tasks learned" in report.index.read_text()
+
+
+def test_a_running_run_with_a_gap_in_its_rows_is_refused(tmp_path: Path) -> None:
+    partial = synthetic_results("er", 0, status="running")
+    partial["success_matrix"][1] = [None] * 4  # row 2 evaluated, row 1 not: not a run in progress
+    partial["success_matrix"][3] = [None] * 4
+    with pytest.raises(ResultsError, match=r"success_matrix\[1\]\[0\].*already learned"):
+        parse_results(partial, tmp_path / "results.json")
 
 
 def test_duplicate_seed_counts_once(runs_root: Path) -> None:

@@ -144,6 +144,9 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
         raise ResultsError(path, "success_matrix", f"{len(matrix)} rows for a stream of {n_tasks} tasks")
     if status == "complete" and len(matrix) != n_tasks:
         raise ResultsError(path, "success_matrix", f"complete run has {len(matrix)} of {n_tasks} rows")
+    if status == "running":  # the trainer writes every row up front; the stages still to come are all null
+        while matrix and isinstance(matrix[-1], list) and all(value is None for value in matrix[-1]):
+            matrix = matrix[:-1]
     checked_matrix: list[list[float | None]] = []
     for tau, row in enumerate(matrix):
         if not isinstance(row, list) or len(row) != n_tasks:

@@ -121,8 +121,9 @@ def ablation_row_label(variant: Variant, rows: list[Variant]) -> str:
 def _caption(group: ReportGroup, what: str) -> str:
     return (
         f"{what}. Protocol: {group.key.protocol.label}; model selection: {group.key.model_selection}; "
-        f"preset: {group.key.preset}. Mean ± standard error over seeds of success rates (%). Best in "
-        "bold, second underlined (FWT and AUC: higher is better; NBT: lower is better)."
+        f"preset: {group.key.preset}. Mean ± standard error over seeds of success rates (%); a cell of "
+        "one seed shows its value alone. Best in bold, second underlined (FWT and AUC: higher is "
+        "better; NBT: lower is better)."
     )
 
 
@@ -144,7 +145,7 @@ def _percent(value: float) -> str:
     return f"{100 * value:.1f}"
 
 
-def _format_cell(cell: Cell | None, common_n: int, bold, underline, pm: str, na: str) -> str:
+def _format_cell(cell: Cell | None, common_n: int, bold, underline, spread, na: str) -> str:
     if cell is None:
         return na
     mean = _percent(cell.mean)
@@ -152,8 +153,10 @@ def _format_cell(cell: Cell | None, common_n: int, bold, underline, pm: str, na:
         mean = bold(mean)
     elif cell.rank == 1:
         mean = underline(mean)
-    error = _percent(cell.stderr) if math.isfinite(cell.stderr) else "n/a"
-    text = f"{mean} {pm} {error}"
+    if cell.n == 1:  # one seed has no spread to show; "± 0.0" would read as a measured zero
+        text = mean
+    else:
+        text = f"{mean} {spread(_percent(cell.stderr) if math.isfinite(cell.stderr) else 'n/a')}"
     return text if cell.n == common_n else f"{text} (n={cell.n})"
 
 
@@ -167,7 +170,8 @@ def to_markdown(table: Table) -> str:
     lines.append("|" + "|".join([":---"] + [":---:"] * len(table.columns)) + "|")
     for label, row in zip(table.row_labels, table.cells):
         rendered = [
-            _format_cell(c, common_n, lambda s: f"**{s}**", lambda s: f"<u>{s}</u>", "±", "–") for c in row
+            _format_cell(c, common_n, lambda s: f"**{s}**", lambda s: f"<u>{s}</u>", lambda e: f"± {e}", "–")
+            for c in row
         ]
         lines.append("| " + " | ".join([label] + rendered) + " |")
     if table.notes:
@@ -203,24 +207,19 @@ def to_latex(table: Table) -> str:
         rf" & {metric_header} \\ \hline",
     ]
     for label, row in zip(table.row_labels, table.cells):
-        rendered = [
+        rendered = [  # the paper's style: 62.0 ($\pm$ 1.0)
             _format_cell(
-                c, common_n, lambda s: rf"\textbf{{{s}}}", lambda s: rf"\underline{{{s}}}", r"($\pm$", "-"
+                c,
+                common_n,
+                lambda s: rf"\textbf{{{s}}}",
+                lambda s: rf"\underline{{{s}}}",
+                lambda e: rf"($\pm$ {e})",
+                "-",
             )
             for c in row
         ]
-        # the paper's style: 62.0 ($\pm$ 1.0)
-        rendered = [r if r == "-" else _close_paren(r) for r in rendered]
         lines.append(f"{latex_escape(label)} & " + " & ".join(rendered) + r" \\")
     lines += [r"\hline", r"\end{tabular}%", "}", r"\end{table*}"]
     if table.notes:
         lines += [f"% {note}" for note in table.notes]
     return "\n".join(lines) + "\n"
-
-
-def _close_paren(text: str) -> str:
-    # "81.0 ($\pm$ 2.0 (n=2)" -> "81.0 ($\pm$ 2.0) (n=2)"
-    if " (n=" in text:
-        value, n = text.split(" (n=", 1)
-        return f"{value}) (n={n}"
-    return text + ")"
