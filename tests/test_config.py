@@ -94,6 +94,11 @@ def test_quick_preset_uses_one_set_of_distillation_weights_on_every_suite():
         assert cfg.algo.lambda_image == cfg.algo.lambda_text == cfg.algo.lambda_extra == 0.005
 
 
+def test_quick_preset_scales_ewc_lambda_and_paper_keeps_liberos():
+    assert make_preset("quick", "tabletop_object", "ewc").algo.ewc_lambda == 5000
+    assert make_preset("paper", "libero_object", "ewc").algo.ewc_lambda == 50000
+
+
 def test_paper_preset_per_suite_weights_and_libero_defaults():
     expected = {"object": (0.003, 0.005), "spatial": (0.005, 0.03), "goal": (0.01, 0.3)}
     for suite, (lambda_p, lambda_feat) in expected.items():

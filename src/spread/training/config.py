@@ -214,6 +214,10 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         # from scratch it cost the first task (best epoch 0.78 against 0.92), so stage 0 skips it
         cfg.train.warmup_steps = 100
         cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
+        # LIBERO's lambda 50000 made the EWC term ~100x the BC loss at a task's start here and EWC
+        # learnt nothing new (object task 1: 0.0 at every evaluation); 5000 (~10x) is the largest
+        # tried that learnt it (0.70). Every lambda from 500 to 5000 forgot task 0 all the same.
+        cfg.algo.ewc_lambda = 5000.0
         # sample the GMM's modes with a small fixed std when acting (robomimic's low-noise
         # evaluation): Sequential's fresh-task success 0.87 against 0.60 with full sampling
         cfg.policy.eval_noise = "low"
