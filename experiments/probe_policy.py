@@ -3,6 +3,7 @@
     python experiments/probe_policy.py RUN_DIR STAGE [--seeds 6] [--episodes 10]
     python experiments/probe_policy.py RUN_DIR STAGE --swap [--episodes 10]
     python experiments/probe_policy.py RUN_DIR STAGE --reproduce
+    python experiments/probe_policy.py RUN_DIR STAGE --bn-draws 4
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
@@ -22,6 +23,15 @@ statistics it moved (December 2026), it did not. A replay runs on the CPU with t
 count (``eval.n_envs``); it is exact for a run trained on the CPU (checked on grid 4), not promised
 for one trained on a GPU.
 A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused.
+
+``--bn-draws N``: how much of the selected score is the BatchNorm statistics. The policy is
+evaluated in eval mode with running statistics that average roughly the last ten training
+batches, and LIBERO's colour jitter draws one setting per batch, so those statistics are a draw.
+Replays the selection evaluation of STAGE's task(s) with the saved statistics, then N times after
+one train-mode pass over the stage's augmented batches (which moves nothing but the statistics),
+then with the cumulative statistics of one pass of un-augmented batches ("clean"). Each line gives
+the mean running variance of the first BatchNorm layer beside the score. Nothing is written to
+RUN_DIR. docs/training.md ("How quick was sized", item 13) has what it measured on grid 6.
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +48,11 @@ import torch
 
 from spread.algos import build_method
 from spread.benchmarks import get_benchmark
+from spread.data.dataset import to_policy_batch
 from spread.evaluation import PolicyRunner, evaluate
 from spread.training.checkpoint import load_policy
 from spread.training.trainer import (
+    Trainer,
     eval_init_ids,
     load_run_config,
     matrix_eval_seed,
@@ -57,6 +70,9 @@ def main() -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--swap", action="store_true", help="scene x instruction table instead")
     mode.add_argument("--reproduce", action="store_true", help="replay the trainer's evaluations")
+    mode.add_argument(
+        "--bn-draws", type=int, default=0, metavar="N", help="re-draw BatchNorm statistics N times"
+    )
     args = parser.parse_args()
     results_path = args.run_dir / "results.json"
     if not results_path.is_file():
@@ -88,8 +104,15 @@ def main() -> None:
         )  # fmt: skip
         return result.success_rate
 
+    if args.bn_draws < 0:
+        parser.error(f"--bn-draws must be >= 0; got {args.bn_draws}")
     if args.reproduce:
         sys.exit(reproduce(args.stage, results, cfg, bench, learnt, success))
+    if args.bn_draws:
+        norms = [m for m in policy.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        if not norms:
+            parser.error(f"{args.run_dir}'s policy has no BatchNorm layer: nothing to re-draw")
+        return bn_draws(args.stage, args.bn_draws, results, cfg, bench, policy, norms, success)
 
     print(
         f"{results['algo']} on {results['benchmark']}, policy after stage {args.stage} "
@@ -125,17 +148,63 @@ def reproduce(stage: int, results: dict, cfg, bench, learnt: list[int], success)
         print(f"success matrix [{row_index}][{position}]: recorded {row[position]:.2f}, replayed {rate:.2f}"
               f"{'' if same else '  DIFFERENT'}", flush=True)  # fmt: skip
     for position in results["stages"][stage]:
-        epoch = results["best_epochs"][position]
-        recorded = results["curves"][position][results["curve_epochs"][position].index(epoch)]
-        ids = eval_init_ids(cfg, bench, order[position], selection=True)
-        rate = success(
-            position, position, selection_eval_seed(cfg.seed, position, stage, epoch), ids, cfg.eval.n_envs
-        )
+        epoch, recorded, rate = replay_selection(position, stage, results, cfg, bench, success)
         print(
             f"selection of task {position} at epoch {epoch}: recorded {recorded:.2f}, replayed {rate:.2f}",
             flush=True,
         )
     return 1 if differs else 0
+
+
+def replay_selection(position: int, stage: int, results: dict, cfg, bench, success):
+    """(epoch, recorded score, replayed score) of the selection evaluation that kept the checkpoint."""
+    epoch = results["best_epochs"][position]
+    recorded = results["curves"][position][results["curve_epochs"][position].index(epoch)]
+    ids = eval_init_ids(cfg, bench, results["task_order"][position], selection=True)
+    seed = selection_eval_seed(cfg.seed, position, stage, epoch)
+    return epoch, recorded, success(position, position, seed, ids, cfg.eval.n_envs)
+
+
+def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms, success) -> None:
+    """Replay STAGE's selection evaluations under re-drawn BatchNorm statistics (see the docstring)."""
+    saved = {k: v.clone() for k, v in policy.state_dict().items()}
+    cfg.log.progress = cfg.log.tensorboard = cfg.log.wandb = False
+    with tempfile.TemporaryDirectory() as scratch:  # the trainer's data pipeline, nothing written to the run
+        trainer = Trainer(cfg, Path(scratch) / "run")
+        trainer._build()
+        trainer.ctx.stage = stage
+        dataset = trainer.stage_dataset(stage)
+
+        def augmented_pass():
+            for batch in trainer._stage_batches():
+                policy(batch)
+
+        def clean_pass():
+            for module in norms:
+                module.reset_running_stats()
+                module.momentum = None  # a cumulative average over the pass
+            trainer.stream.n_windows = len(dataset)
+            for windows in trainer.stream.epoch(cfg.train.max_steps_per_epoch):
+                policy(to_policy_batch(dataset.gather(windows), trainer.device))
+
+        print(f"{results['algo']} on {results['benchmark']}: selection replays of the stage-{stage} policy")
+        draws = [("saved statistics", None)]
+        draws += [(f"draw {i + 1} (one augmented pass)", augmented_pass) for i in range(n_draws)]
+        draws.append(("clean (one un-augmented pass, cumulative)", clean_pass))
+        for label, redraw in draws:
+            policy.load_state_dict(saved)
+            if redraw is not None:
+                policy.train()
+                with torch.no_grad():
+                    redraw()
+            variance = norms[0].running_var.mean().item()
+            for position in results["stages"][stage]:
+                epoch, recorded, rate = replay_selection(position, stage, results, cfg, bench, success)
+                print(
+                    f"task {position}, epoch {epoch} (recorded {recorded:.2f}): {label}: {rate:.2f} "
+                    f"(first BatchNorm running_var mean {variance:.4f})",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -114,6 +114,36 @@ def test_probe_policy_reproduce_replays_the_success_matrix_row_and_the_selection
     assert result.returncode == 1 and "[1][0]" in result.stdout and "DIFFERENT" in result.stdout
 
 
+def test_probe_policy_bn_draws_replays_the_selection_under_redrawn_statistics(grid, tmp_path):
+    run_dir, results = copy_run(grid, "sequential", tmp_path)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    lines = [line for line in probe(run_dir, "--bn-draws", "2").splitlines() if line.startswith("task 1")]
+    labels = [line.split(": ")[1] for line in lines]
+    assert labels == [
+        "saved statistics",
+        "draw 1 (one augmented pass)",
+        "draw 2 (one augmented pass)",
+        "clean (one un-augmented pass, cumulative)",
+    ]
+    epoch = results["best_epochs"][1]
+    assert all(line.startswith(f"task 1, epoch {epoch} (recorded ") for line in lines)
+    variances = [float(line.rsplit("mean ", 1)[1].rstrip(")")) for line in lines]
+    assert variances[1] != variances[0] and variances[3] != variances[1]  # each pass moved the statistics
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # nothing written
+
+
+def test_probe_policy_refuses_a_negative_number_of_draws(grid):
+    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1", "--bn-draws", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "--bn-draws must be >= 0" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
 def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, tmp_path):
     run_dir, _ = copy_run(grid, "er", tmp_path, algo="packnet")
     config = json.loads((run_dir / "config.json").read_text())
