@@ -30,8 +30,10 @@ batches, and LIBERO's colour jitter draws one setting per batch, so those statis
 Replays the selection evaluation of STAGE's task(s) with the saved statistics, then N times after
 one train-mode pass over the stage's augmented batches (which moves nothing but the statistics),
 then with the cumulative statistics of one pass of un-augmented batches ("clean"). Each line gives
-the mean running variance of the first BatchNorm layer beside the score. Nothing is written to
-RUN_DIR. docs/training.md ("How quick was sized", item 13) has what it measured on grid 6.
+the mean running variance of the first BatchNorm layer beside the score. The draws come from the
+run's seeds, so a rerun repeats them. Nothing is written to RUN_DIR; the batches come from the
+run's demonstrations (``data.demo_dir``), recorded there first if they are missing, as training
+would. docs/training.md ("How quick was sized", item 13) has what it measured on grid 6.
 """
 
 from __future__ import annotations
