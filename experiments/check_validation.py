@@ -52,8 +52,9 @@ def check(out: Path) -> tuple[list[str], bool]:
                 "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
             ]
             for algo, variant in by_algo.items():
-                metrics = " | ".join(
-                    f"{100 * variant.metric(m)[0]:.1f} ± {100 * variant.metric(m)[1]:.1f}"
+                metrics = " | ".join(  # one seed has no standard error to show
+                    f"{100 * variant.metric(m)[0]:.1f}"
+                    + (f" ± {100 * variant.metric(m)[1]:.1f}" if len(variant.runs) > 1 else "")
                     for m in ("fwt", "nbt", "auc")
                 )
                 lines.append(
@@ -88,7 +89,10 @@ def check(out: Path) -> tuple[list[str], bool]:
                         gaps = {
                             m: 100 * (spread.metric(m)[0] - other.metric(m)[0]) for m in ("fwt", "nbt", "auc")
                         }
-                        diffs = ", ".join(f"{m.upper()} {gap:+.1f}" for m, gap in gaps.items())
+                        # + 0.0 turns a rounded -0.0 into 0.0
+                        diffs = ", ".join(
+                            f"{m.upper()} {round(gap, 1) + 0.0:+.1f}" for m, gap in gaps.items()
+                        )
                         lines.append(f"- as measured, SPREAD − {rival}: {diffs} (percentage points)")
             lines.append("")
     return lines, ok

@@ -43,6 +43,7 @@ def test_check_validation_lists_every_method_and_each_criterion(grid):
     assert "freshly learned tasks succeed" in text and "Sequential forgets" in text
     assert "er forgets less than Sequential" in text and "spread forgets less than Sequential" in text
     assert "SPREAD − er" in text
+    assert "±" not in text and "-0.0" not in text  # one seed: no standard error, and no signed zero
     assert ok == all("- [x]" in line for line in lines if line.startswith("- ["))
 
 
