@@ -347,6 +347,19 @@ def test_full_report_writes_tables_figures_and_cli(runs_root: Path, tmp_path: Pa
     assert main(["report", str(tmp_path / "missing"), "--out", str(out)]) == 2
 
 
+def test_drift_of_a_stream_too_short_for_a_radar_is_drawn_as_bars(tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    for algo in ("sequential", "spread"):
+        results = synthetic_results(algo, 0)
+        results["drift"] = {m: values[:2] for m, values in results["drift"].items()}  # two steps (3 tasks)
+        write_run(root, results)
+    report = build_report([root], tmp_path / "r", default_config=default_config)
+    figures = {p.name for p in (tmp_path / "r" / "figures").iterdir()}
+    assert "drift_bars_tabletop_object.png" in figures and "drift_bars_tabletop_object.pdf" in figures
+    assert not any(name.startswith("drift_radar") for name in figures)
+    assert any(path.name == "drift_bars_tabletop_object.png" for g in report.groups for path in g.files)
+
+
 def test_videos_need_saved_policies_and_say_so(runs_root: Path, tmp_path: Path) -> None:
     report = build_report(
         [runs_root], tmp_path / "r", figures=False, videos=True, default_config=default_config

@@ -175,18 +175,72 @@ def success_matrix_figure(group, benchmark, variants, out_dir):
     return _save(fig, out_dir, f"success_matrix_{benchmark}")
 
 
-def drift_radar_figure(group, benchmark, variants, out_dir):
-    """Per modality, a radar with one axis per incremental step and one polygon per method."""
-    modalities = [
-        m for m in DRIFT_MODALITIES if any(run.drift.get(m) for variant in variants for run in variant.runs)
-    ]
+def _drift_curves(variants) -> dict[str, list[tuple[Variant, np.ndarray]]]:
+    """modality -> [(variant, drift per incremental step, mean over seeds)], modalities in paper order."""
     curves: dict[str, list[tuple[Variant, np.ndarray]]] = {}
-    for modality in modalities:
+    for modality in DRIFT_MODALITIES:
         for variant in variants:
             per_seed = [np.asarray(r.drift[modality], float) for r in variant.runs if r.drift.get(modality)]
             if per_seed and len({len(s) for s in per_seed}) == 1:
                 curves.setdefault(modality, []).append((variant, np.mean(per_seed, axis=0)))
-    modalities = [m for m in modalities if m in curves and len(curves[m][0][1]) >= 3]  # a radar needs 3 axes
+    return curves
+
+
+def _drift_title(group, benchmark: str, how: str) -> str:
+    return (
+        f"Representation drift between consecutive policies — {benchmark} (lower is better)\n"
+        f"{how}\n{_subtitle(group)}"
+    )
+
+
+def drift_figure(group, benchmark, variants, out_dir):
+    """The paper's drift radar per modality; grouped bars when the stream has under 3 steps to spoke."""
+    curves = _drift_curves(variants)
+    if not curves:
+        return []
+    n_steps = max(len(values) for entries in curves.values() for _, values in entries)
+    if n_steps >= 3:  # a radar needs three spokes
+        return drift_radar_figure(group, benchmark, curves, out_dir)
+    return drift_bars_figure(group, benchmark, curves, out_dir)
+
+
+def drift_bars_figure(group, benchmark, curves, out_dir):
+    """Per modality, bars per incremental step, one per method: the radar's content for short streams."""
+    modalities = list(curves)
+    labels = sorted({v.label for m in modalities for v, _ in curves[m]}, key=method_sort_key)
+    colors = _colors(labels)
+    cols = min(len(modalities), 3)
+    rows = -(-len(modalities) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    for ax, modality in zip(axes.flat, modalities):
+        entries = curves[modality]
+        n_steps = max(len(values) for _, values in entries)
+        width = 0.8 / len(entries)
+        positions = np.arange(n_steps)
+        for i, (variant, values) in enumerate(entries):
+            ax.bar(positions[: len(values)] + (i - (len(entries) - 1) / 2) * width, values, width,
+                   color=colors[variant.label], label=_seeds_text(variant))  # fmt: skip
+        ax.set_xticks(positions, [f"{i + 1}→{i + 2}" for i in range(n_steps)], fontsize=8)
+        ax.set_xlabel("incremental step (after task i → after task i+1)", fontsize=8)
+        ax.set_ylabel("mean feature distance", fontsize=8)
+        ax.tick_params(axis="y", labelsize=7)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_title(MODALITY_NAMES.get(modality, modality), fontsize=10)
+    for ax in list(axes.flat)[len(modalities) :]:
+        ax.axis("off")
+    handles, names = axes.flat[0].get_legend_handles_labels()
+    fig.legend(
+        handles, names, loc="upper center", bbox_to_anchor=(0.5, 0.91), ncol=min(len(names), 6), fontsize=9
+    )
+    how = "bars: mean feature distance per step (a radar needs three steps; this stream has fewer)"
+    fig.suptitle(_drift_title(group, benchmark, how), fontsize=9)
+    fig.subplots_adjust(top=0.76, hspace=0.6, wspace=0.35)
+    return _save(fig, out_dir, f"drift_bars_{benchmark}")
+
+
+def drift_radar_figure(group, benchmark, curves, out_dir):
+    """Per modality, a radar with one axis per incremental step and one polygon per method."""
+    modalities = [m for m in curves if len(curves[m][0][1]) >= 3]
     if not modalities:
         return []
     colors = _colors(sorted({v.label for m in modalities for v, _ in curves[m]}))
@@ -213,12 +267,8 @@ def drift_radar_figure(group, benchmark, variants, out_dir):
     fig.legend(
         handles, names, loc="upper center", bbox_to_anchor=(0.5, 0.93), ncol=min(len(names), 6), fontsize=9
     )
-    fig.suptitle(
-        f"Representation drift between consecutive policies — {benchmark} (lower is better)\n"
-        f"radius: mean feature distance; spokes: incremental step (after task i → after task i+1)\n"
-        f"{_subtitle(group)}",
-        fontsize=9,
-    )
+    how = "radius: mean feature distance; spokes: incremental step (after task i → after task i+1)"
+    fig.suptitle(_drift_title(group, benchmark, how), fontsize=9)
     fig.subplots_adjust(top=0.80, hspace=0.45)
     return _save(fig, out_dir, f"drift_radar_{benchmark}")
 
@@ -254,7 +304,7 @@ def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:
     for benchmark in group.benchmarks:
         variants = _ordered([v for v in main if v.benchmark == benchmark and v.runs])
         for make in (success_per_step_figure, fwt_per_step_figure, nbt_per_step_figure,
-                     success_matrix_figure, drift_radar_figure):  # fmt: skip
+                     success_matrix_figure, drift_figure):  # fmt: skip
             written += make(group, benchmark, variants, out_dir)
     for (benchmark, algo, family), variants in sorted(group.ablations().items()):
         written += ablation_figure(group, benchmark, algo, family, variants, out_dir)
