@@ -194,7 +194,7 @@ def _drift_title(group, benchmark: str, how: str) -> str:
 
 
 def drift_figure(group, benchmark, variants, out_dir):
-    """The paper's drift radar per modality; grouped bars when the stream has under 3 steps to spoke."""
+    """The paper's drift radar per modality; grouped bars for a stream of fewer than three steps."""
     curves = _drift_curves(variants)
     if not curves:
         return []
@@ -207,8 +207,7 @@ def drift_figure(group, benchmark, variants, out_dir):
 def drift_bars_figure(group, benchmark, curves, out_dir):
     """Per modality, bars per incremental step, one per method: the radar's content for short streams."""
     modalities = list(curves)
-    labels = sorted({v.label for m in modalities for v, _ in curves[m]}, key=method_sort_key)
-    colors = _colors(labels)
+    colors = _colors(sorted({v.label for m in modalities for v, _ in curves[m]}))
     cols = min(len(modalities), 3)
     rows = -(-len(modalities) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
