@@ -186,11 +186,21 @@ def _drift_curves(variants) -> dict[str, list[tuple[Variant, np.ndarray]]]:
     return curves
 
 
-def _drift_title(group, benchmark: str, how: str) -> str:
-    return (
+def _finish_drift(fig, axes, n_panels: int, group, benchmark: str, how: str, legend_y: float,
+                  out_dir: Path, name: str, **spacing) -> list[Path]:  # fmt: skip
+    """Blank the unused panels, add one legend for all and the title, save as ``name``."""
+    for ax in list(axes.flat)[n_panels:]:
+        ax.axis("off")
+    handles, names = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, legend_y), ncol=min(len(names), 6),
+               fontsize=9)  # fmt: skip
+    fig.suptitle(
         f"Representation drift between consecutive policies — {benchmark} (lower is better)\n"
-        f"{how}\n{_subtitle(group)}"
+        f"{how}\n{_subtitle(group)}",
+        fontsize=9,
     )
+    fig.subplots_adjust(**spacing)
+    return _save(fig, out_dir, name)
 
 
 def drift_figure(group, benchmark, variants, out_dir):
@@ -225,16 +235,9 @@ def drift_bars_figure(group, benchmark, curves, out_dir):
         ax.tick_params(axis="y", labelsize=7)
         ax.grid(axis="y", alpha=0.3)
         ax.set_title(MODALITY_NAMES.get(modality, modality), fontsize=10)
-    for ax in list(axes.flat)[len(modalities) :]:
-        ax.axis("off")
-    handles, names = axes.flat[0].get_legend_handles_labels()
-    fig.legend(
-        handles, names, loc="upper center", bbox_to_anchor=(0.5, 0.91), ncol=min(len(names), 6), fontsize=9
-    )
     how = "bars: mean feature distance per step (a radar needs three steps; this stream has fewer)"
-    fig.suptitle(_drift_title(group, benchmark, how), fontsize=9)
-    fig.subplots_adjust(top=0.76, hspace=0.6, wspace=0.35)
-    return _save(fig, out_dir, f"drift_bars_{benchmark}")
+    return _finish_drift(fig, axes, len(modalities), group, benchmark, how, 0.91, out_dir,
+                         f"drift_bars_{benchmark}", top=0.76, hspace=0.6, wspace=0.35)  # fmt: skip
 
 
 def drift_radar_figure(group, benchmark, curves, out_dir):
@@ -260,16 +263,9 @@ def drift_radar_figure(group, benchmark, curves, out_dir):
         ax.set_rlabel_position(90 + 180 / n_axes)  # radial numbers between two spokes, not on one
         ax.tick_params(axis="y", labelsize=7)
         ax.set_title(MODALITY_NAMES.get(modality, modality), fontsize=10, pad=12)
-    for ax in list(axes.flat)[len(modalities) :]:
-        ax.axis("off")
-    handles, names = axes.flat[0].get_legend_handles_labels()
-    fig.legend(
-        handles, names, loc="upper center", bbox_to_anchor=(0.5, 0.93), ncol=min(len(names), 6), fontsize=9
-    )
     how = "radius: mean feature distance; spokes: incremental step (after task i → after task i+1)"
-    fig.suptitle(_drift_title(group, benchmark, how), fontsize=9)
-    fig.subplots_adjust(top=0.80, hspace=0.45)
-    return _save(fig, out_dir, f"drift_radar_{benchmark}")
+    return _finish_drift(fig, axes, len(modalities), group, benchmark, how, 0.93, out_dir,
+                         f"drift_radar_{benchmark}", top=0.80, hspace=0.45)  # fmt: skip
 
 
 def ablation_figure(group, benchmark, algo, family, variants, out_dir):
