@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from spread.report import read_results
 from spread.training.checkpoint import CheckpointError, CheckpointStore, load_tree, save_tree
 from spread.training.trainer import rng_state, set_rng_state
 
@@ -75,6 +76,9 @@ def test_sigkill_and_resume_gives_the_same_results(tmp_path):
     for at in (2, 6):  # during stage 0's training, then during stage 1's; each restart resumes
         kills += run_until_killed(cmd, interrupted, at)
     assert kills == 2
+    # killed in stage 1: the report reads the run in progress as the trainer left it (1 of 2 rows)
+    in_progress = read_results(interrupted / "results.json")
+    assert in_progress.status == "running" and in_progress.n_learned == 1
     final = subprocess.run(cmd, env=run_env(), capture_output=True, text=True)
     assert final.returncode == 0, final.stderr
     a = json.loads((straight / "results.json").read_text())
