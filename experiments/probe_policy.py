@@ -50,7 +50,6 @@ import torch
 
 from spread.algos import build_method
 from spread.benchmarks import get_benchmark
-from spread.data.dataset import to_policy_batch
 from spread.evaluation import PolicyRunner, evaluate
 from spread.training.checkpoint import load_policy
 from spread.training.trainer import (
@@ -175,9 +174,8 @@ def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms,
         trainer = Trainer(cfg, Path(scratch) / "run")
         trainer._build()
         trainer.ctx.stage = stage
-        dataset = trainer.stage_dataset(stage)
 
-        def augmented_pass():
+        def stage_pass():  # the stage's training batches, forward only
             for batch in trainer._stage_batches():
                 policy(batch)
 
@@ -185,13 +183,12 @@ def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms,
             for module in norms:
                 module.reset_running_stats()
                 module.momentum = None  # a cumulative average over the pass
-            trainer.stream.n_windows = len(dataset)
-            for windows in trainer.stream.epoch(cfg.train.max_steps_per_epoch):
-                policy(to_policy_batch(dataset.gather(windows), trainer.device))
+            trainer.augmenter.enabled = False  # un-augmented; the clean pass is the last of all
+            stage_pass()
 
         print(f"{results['algo']} on {results['benchmark']}: selection replays of the stage-{stage} policy")
         draws = [("saved statistics", None)]
-        draws += [(f"draw {i + 1} (one augmented pass)", augmented_pass) for i in range(n_draws)]
+        draws += [(f"draw {i + 1} (one augmented pass)", stage_pass) for i in range(n_draws)]
         draws.append(("clean (one un-augmented pass, cumulative)", clean_pass))
         for label, redraw in draws:
             policy.load_state_dict(saved)
