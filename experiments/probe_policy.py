@@ -4,6 +4,7 @@
     python experiments/probe_policy.py RUN_DIR STAGE --swap [--episodes 10]
     python experiments/probe_policy.py RUN_DIR STAGE --reproduce
     python experiments/probe_policy.py RUN_DIR STAGE --bn-draws 4
+    python experiments/probe_policy.py RUN_DIR STAGE --instruction-sensitivity
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
@@ -34,11 +35,20 @@ the mean running variance of the first BatchNorm layer beside the score. The dra
 run's seeds, so a rerun repeats them. Nothing is written to RUN_DIR; the batches come from the
 run's demonstrations (``data.demo_dir``), recorded there first if they are missing, as training
 would. docs/training.md ("How quick was sized", item 13) has what it measured on grid 6.
+
+``--instruction-sensitivity``: how much the policy's tokens depend on the instruction, without a
+rollout. Over one un-augmented pass of each learnt task's demonstrations, the instruction is
+replaced by each other task's of the run's stream, and the relative change of every token that can
+depend on it (both cameras through FiLM, the language token, and the action token the transformer
+hands the GMM head) is printed, with the mean action's shift. A policy trained on one task can be
+asked this too, which shows what a distillation teacher holds its student to. The batches come
+from the run's demonstrations, as for ``--bn-draws``; nothing is written to RUN_DIR.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -73,6 +83,9 @@ def main() -> None:
     mode.add_argument("--reproduce", action="store_true", help="replay the trainer's evaluations")
     mode.add_argument(
         "--bn-draws", type=int, default=0, metavar="N", help="re-draw BatchNorm statistics N times"
+    )
+    mode.add_argument(
+        "--instruction-sensitivity", action="store_true", help="token change when the instruction is swapped"
     )
     args = parser.parse_args()
     results_path = args.run_dir / "results.json"
@@ -109,6 +122,8 @@ def main() -> None:
         parser.error(f"--bn-draws must be >= 0; got {args.bn_draws}")
     if args.reproduce:
         sys.exit(reproduce(args.stage, results, cfg, bench, learnt, success))
+    if args.instruction_sensitivity:
+        return instruction_sensitivity(args.stage, results, cfg, policy, embeddings, learnt)
     if args.bn_draws:
         norms = [m for m in policy.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
         if not norms:
@@ -169,10 +184,7 @@ def replay_selection(position: int, stage: int, results: dict, cfg, bench, succe
 def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms, success) -> None:
     """Replay STAGE's selection evaluations under re-drawn BatchNorm statistics (see the docstring)."""
     saved = {k: v.clone() for k, v in policy.state_dict().items()}
-    cfg.log.progress = cfg.log.tensorboard = cfg.log.wandb = False
-    with tempfile.TemporaryDirectory() as scratch:  # the trainer's data pipeline, nothing written to the run
-        trainer = Trainer(cfg, Path(scratch) / "run")
-        trainer._build()
+    with data_pipeline(cfg) as trainer:
         trainer.ctx.stage = stage
 
         def stage_pass():  # the stage's training batches, forward only
@@ -204,6 +216,55 @@ def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms,
                     f"(first BatchNorm running_var mean {variance:.4f})",
                     flush=True,
                 )
+
+
+@contextlib.contextmanager
+def data_pipeline(cfg):
+    """A trainer built on the run's config, for its batches; it writes into a scratch folder only."""
+    cfg.log.progress = cfg.log.tensorboard = cfg.log.wandb = False
+    with tempfile.TemporaryDirectory() as scratch:
+        trainer = Trainer(cfg, Path(scratch) / "run")
+        trainer._build()
+        yield trainer
+
+
+# the tokens an instruction can reach: FiLM conditions both cameras, the language token is its own
+SENSITIVE_TOKENS = ("agentview", "eye_in_hand", "language")
+
+
+@torch.no_grad()
+def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, learnt: list[int]) -> None:
+    """Relative token change under a swapped instruction, on each learnt task's demonstrations."""
+    stream = [k for s in results["stages"] for k in s]
+    print(
+        f"{results['algo']} on {results['benchmark']}, policy after stage {stage}: relative change "
+        "||t(obs, other) - t(obs, own)|| / ||t(obs, own)|| over one un-augmented pass of the demos"
+    )
+    columns = " | ".join([*SENSITIVE_TOKENS, "action token", "mean-action shift"])
+    print(f"demos of | instruction of | {columns}")
+    policy.eval()
+    with data_pipeline(cfg) as trainer:
+        trainer.augmenter.enabled = False
+        for own in learnt:
+            trainer.ctx.stage = next(s for s, tasks in enumerate(results["stages"]) if own in tasks)
+            batches = list(trainer._stage_batches())
+            for other in (k for k in stream if k != own):
+                sums = dict.fromkeys([*SENSITIVE_TOKENS, "action token"], 0.0)
+                norms = dict.fromkeys(sums, 0.0)
+                shift, count = 0.0, 0
+                for batch in batches:
+                    swapped = dict(batch, task_emb=embeddings[other].expand_as(batch["task_emb"]))
+                    pair = [policy.encode_tokens(b) for b in (batch, swapped)]
+                    for tokens in pair:
+                        tokens["action token"] = policy.temporal(tokens)
+                    for name in sums:
+                        sums[name] += (pair[1][name] - pair[0][name]).square().sum().item()
+                        norms[name] += pair[0][name].square().sum().item()
+                    means = [policy.head(tokens["action token"]).mean for tokens in pair]
+                    shift += (means[1] - means[0]).norm(dim=-1).sum().item()
+                    count += means[0].shape[0] * means[0].shape[1]
+                changes = " | ".join(f"{math.sqrt(sums[n] / norms[n]):.3f}" for n in sums)
+                print(f"task {own} | task {other} | {changes} | {shift / count:.3f}", flush=True)
 
 
 if __name__ == "__main__":

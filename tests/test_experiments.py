@@ -133,6 +133,43 @@ def test_probe_policy_bn_draws_replays_the_selection_under_redrawn_statistics(gr
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # nothing written
 
 
+def test_probe_policy_instruction_sensitivity_matches_the_language_token_computed_directly(grid, tmp_path):
+    from spread.benchmarks import get_benchmark
+    from spread.training.checkpoint import load_policy
+    from spread.training.trainer import load_run_config, task_embeddings
+
+    run_dir, results = copy_run(grid, "spread", tmp_path)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    rows = [line.split(" | ") for line in probe(run_dir, "--instruction-sensitivity").splitlines()]
+    rows = {(row[0], row[1]): [float(x) for x in row[2:]] for row in rows if row[0].startswith("task ")}
+    assert sorted(rows) == [("task 0", "task 1"), ("task 1", "task 0")]
+    assert all(len(values) == 5 and all(v >= 0 for v in values) for values in rows.values())
+    # the language token is one per task, so its relative change is that of the encoder's outputs
+    cfg = load_run_config(run_dir)
+    embeddings = task_embeddings(cfg, get_benchmark(results["benchmark"]), results["task_order"])
+    policy = load_policy(run_dir / "policies" / "stage_1")
+    with torch.no_grad():
+        own, other = policy.language_encoder(embeddings[:2])
+    expected = ((other - own).norm() / own.norm()).item()
+    assert rows[("task 0", "task 1")][2] == pytest.approx(expected, abs=1e-3)
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # nothing written
+
+
+def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_tasks_to_come(grid):
+    run_dir = grid / "tabletop_object" / "spread" / "default" / "seed0"
+    script = str(EXPERIMENTS / "probe_policy.py")
+    result = subprocess.run(
+        [sys.executable, script, str(run_dir), "0", "--instruction-sensitivity"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert [line.split(" | ")[:2] for line in result.stdout.splitlines() if line.startswith("task ")] == [
+        ["task 0", "task 1"]
+    ]
+
+
 def test_probe_policy_refuses_a_negative_number_of_draws(grid):
     run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
     result = subprocess.run(
