@@ -40,9 +40,10 @@ would. docs/training.md ("How quick was sized", item 13) has what it measured on
 rollout. Over one un-augmented pass of each learnt task's demonstrations, the instruction is
 replaced by each other task's of the run's stream, and the relative change of every token that can
 depend on it (both cameras through FiLM, the language token, and the action token the transformer
-hands the GMM head) is printed, with the mean action's shift. A policy trained on one task can be
-asked this too, which shows what a distillation teacher holds its student to. The batches come
-from the run's demonstrations, as for ``--bn-draws``; nothing is written to RUN_DIR.
+hands the GMM head) is printed, with the shift of the GMM's mean action (L2, in the policy's
+action units, per step). A policy trained on one task can be asked this too, which shows what a
+distillation teacher holds its student to. The batches come from the run's demonstrations, as for
+``--bn-draws``; nothing is written to RUN_DIR.
 """
 
 from __future__ import annotations
