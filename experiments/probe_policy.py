@@ -241,31 +241,37 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
         f"{results['algo']} on {results['benchmark']}, policy after stage {stage}: relative change "
         "||t(obs, other) - t(obs, own)|| / ||t(obs, own)|| over one un-augmented pass of the demos"
     )
-    columns = " | ".join([*SENSITIVE_TOKENS, "action token", "mean-action shift"])
-    print(f"demos of | instruction of | {columns}")
+    names = [*SENSITIVE_TOKENS, "action token"]
+    print(f"demos of | instruction of | {' | '.join(names)} | mean-action shift")
+
+    def tokens_and_mean(batch):
+        tokens = policy.encode_tokens(batch)
+        tokens["action token"] = policy.temporal(tokens)
+        return tokens, policy.head(tokens["action token"]).mean
+
     policy.eval()
     with data_pipeline(cfg) as trainer:
         trainer.augmenter.enabled = False
         for own in learnt:
+            others = [k for k in stream if k != own]
+            sums = {other: dict.fromkeys(names, 0.0) for other in others}
+            norms, shifts, count = dict.fromkeys(names, 0.0), dict.fromkeys(others, 0.0), 0
             trainer.ctx.stage = next(s for s, tasks in enumerate(results["stages"]) if own in tasks)
-            batches = list(trainer._stage_batches())
-            for other in (k for k in stream if k != own):
-                sums = dict.fromkeys([*SENSITIVE_TOKENS, "action token"], 0.0)
-                norms = dict.fromkeys(sums, 0.0)
-                shift, count = 0.0, 0
-                for batch in batches:
-                    swapped = dict(batch, task_emb=embeddings[other].expand_as(batch["task_emb"]))
-                    pair = [policy.encode_tokens(b) for b in (batch, swapped)]
-                    for tokens in pair:
-                        tokens["action token"] = policy.temporal(tokens)
-                    for name in sums:
-                        sums[name] += (pair[1][name] - pair[0][name]).square().sum().item()
-                        norms[name] += pair[0][name].square().sum().item()
-                    means = [policy.head(tokens["action token"]).mean for tokens in pair]
-                    shift += (means[1] - means[0]).norm(dim=-1).sum().item()
-                    count += means[0].shape[0] * means[0].shape[1]
-                changes = " | ".join(f"{math.sqrt(sums[n] / norms[n]):.3f}" for n in sums)
-                print(f"task {own} | task {other} | {changes} | {shift / count:.3f}", flush=True)
+            for batch in trainer._stage_batches():
+                base, base_mean = tokens_and_mean(batch)  # once per batch, whatever the other instructions
+                for name in names:
+                    norms[name] += base[name].square().sum().item()
+                count += base_mean.shape[0] * base_mean.shape[1]
+                for other in others:
+                    swapped, mean = tokens_and_mean(
+                        dict(batch, task_emb=embeddings[other].expand_as(batch["task_emb"]))
+                    )
+                    for name in names:
+                        sums[other][name] += (swapped[name] - base[name]).square().sum().item()
+                    shifts[other] += (mean - base_mean).norm(dim=-1).sum().item()
+            for other in others:
+                changes = " | ".join(f"{math.sqrt(sums[other][n] / norms[n]):.3f}" for n in names)
+                print(f"task {own} | task {other} | {changes} | {shifts[other] / count:.3f}", flush=True)
 
 
 if __name__ == "__main__":
