@@ -124,6 +124,8 @@ def main() -> None:
     if args.reproduce:
         sys.exit(reproduce(args.stage, results, cfg, bench, learnt, success))
     if args.instruction_sensitivity:
+        if len({k for stage in results["stages"] for k in stage}) < 2:
+            parser.error(f"{args.run_dir}'s stream has one task: there is no other instruction to swap in")
         return instruction_sensitivity(args.stage, results, cfg, policy, embeddings, learnt)
     if args.bn_draws:
         norms = [m for m in policy.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]

@@ -170,6 +170,24 @@ def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_t
     ]
 
 
+def test_probe_policy_instruction_sensitivity_refuses_a_one_task_stream(grid, tmp_path):
+    run_dir, _ = copy_run(grid, "spread", tmp_path, stages=[[0]])
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(EXPERIMENTS / "probe_policy.py"),
+            str(run_dir),
+            "0",
+            "--instruction-sensitivity",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "no other instruction to swap in" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
 def test_probe_policy_refuses_a_negative_number_of_draws(grid):
     run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
     result = subprocess.run(
