@@ -275,3 +275,43 @@ def test_retrain_stage_leaves_a_run_folder_given_as_out_alone(grid, tmp_path):
     assert result.returncode == 2 and "another configuration" in result.stderr
     assert "Traceback" not in result.stderr
     assert sorted(p.relative_to(other) for p in other.rglob("*")) == before
+
+
+def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_path):
+    runs = tmp_path / "runs"
+    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    results = json.loads((run_dir / "results.json").read_text())
+    results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos" / "tabletop_object_32px_v3")
+    (run_dir / "results.json").write_text(json.dumps(results))
+    (run_dir / "sweep_request.json").write_text(json.dumps({"benchmark": "tabletop_object", "algo": "er"}))
+    running = runs / "tabletop_object" / "spread" / "default" / "seed0"
+    running.mkdir(parents=True)
+    (running / "results.json").write_text(json.dumps({**results, "status": "running"}))
+
+    dest = tmp_path / "archive"
+    archived, left_out = load_script("archive_runs").archive(runs, dest)
+    assert archived == [run_dir.resolve()] and left_out == [running.resolve()]
+    copied = dest / "tabletop_object" / "er" / "default" / "seed0"
+    assert sorted(p.name for p in copied.iterdir()) == ["results.json", "sweep_request.json"]
+    kept = json.loads((copied / "results.json").read_text())
+    assert kept["config"]["data"]["demo_dir"] == "demos/tabletop_object_32px_v3"
+    kept.pop("config"), results.pop("config")
+    assert kept == results
+    assert str(tmp_path) not in (copied / "results.json").read_text()
+
+    from spread.report.runs import load_runs  # the report reads the archive as it reads the runs
+
+    assert [run.metrics for run in load_runs([dest]).runs] == [results["metrics"]]
+
+
+def test_archive_runs_refuses_an_absolute_path_outside_the_grid_and_writes_nothing(grid, tmp_path):
+    # the smoke grid's demo cache lies outside it: archiving would publish that folder's path
+    dest = tmp_path / "archive"
+    script = EXPERIMENTS / "archive_runs.py"
+    command = [sys.executable, str(script), str(grid), str(dest)]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1
+    assert "key 'config.data.demo_dir'" in result.stderr and "outside" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not dest.exists()

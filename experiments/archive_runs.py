@@ -1,0 +1,90 @@
+"""Copy the result files of a grid's finished runs into a small folder that can be published.
+
+    python experiments/archive_runs.py runs/validation docs/results/validation
+
+For every complete run under RUNS it copies ``results.json`` (which holds the run's whole
+configuration, success matrix, curves and metrics) and ``sweep_request.json`` to the same place
+under DEST, without checkpoints or policies: ``spread report DEST`` then rebuilds every table and
+figure but the videos, and a copy of DEST put back under a runs folder lets ``spread sweep`` skip
+those runs. Paths under RUNS (the demo cache, say) are written relative to RUNS, so the archive
+names no folder of the machine that ran the grid; any other absolute path stops the copy, with
+its key named. Running runs are listed and left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from spread.report.runs import RESULTS_FILE
+from spread.sweep import REQUEST_FILE
+
+
+class ArchiveError(ValueError):
+    """A run that cannot be archived as it is (it names an absolute path outside the grid)."""
+
+
+def relative_paths(value: Any, root: Path, file: Path, key: str = "") -> Any:
+    """``value`` with every string under ``root`` made relative to it; other absolute paths refused."""
+    if isinstance(value, dict):
+        return {k: relative_paths(v, root, file, f"{key}.{k}" if key else k) for k, v in value.items()}
+    if isinstance(value, list):
+        return [relative_paths(v, root, file, f"{key}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, str) and value.startswith("/"):
+        if not Path(value).is_relative_to(root):
+            raise ArchiveError(f"{file}: key {key!r}: {value!r} is an absolute path outside {root}")
+        return str(Path(value).relative_to(root))
+    return value
+
+
+def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
+    """Archive every complete run under ``runs`` into ``dest``; returns (archived, left out)."""
+    runs = runs.resolve()
+    archived, left_out = [], []
+    for results_path in sorted(runs.rglob(RESULTS_FILE)):
+        run_dir = results_path.parent
+        if run_dir.is_relative_to(dest.resolve()):
+            continue
+        try:
+            results = json.loads(results_path.read_text())
+        except json.JSONDecodeError as error:
+            raise ArchiveError(f"{results_path}: not JSON ({error})") from None
+        if results.get("status") != "complete":
+            left_out.append(run_dir)
+            continue
+        target = dest / run_dir.relative_to(runs)
+        files = {RESULTS_FILE: relative_paths(results, runs, results_path)}
+        request_path = run_dir / REQUEST_FILE
+        if request_path.exists():
+            files[REQUEST_FILE] = relative_paths(json.loads(request_path.read_text()), runs, request_path)
+        target.mkdir(parents=True, exist_ok=True)
+        for name, content in files.items():  # everything checked before anything is written
+            (target / name).write_text(json.dumps(content, indent=1) + "\n")
+        archived.append(run_dir)
+    return archived, left_out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", type=Path, help="a folder of run folders (a sweep's --out)")
+    parser.add_argument("dest", type=Path, help="where the archive goes (created)")
+    args = parser.parse_args(argv)
+    if not args.runs.is_dir():
+        print(f"archive_runs: {args.runs} is not a folder", file=sys.stderr)
+        return 2
+    try:
+        archived, left_out = archive(args.runs, args.dest)
+    except ArchiveError as error:
+        print(f"archive_runs: {error}", file=sys.stderr)
+        return 1
+    for run_dir in left_out:
+        print(f"left out (still running): {run_dir.relative_to(args.runs.resolve())}")
+    print(f"archived {len(archived)} complete runs into {args.dest}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
