@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from spread.sweep import RunSpec, run_state
 from spread.training import run_training
 
 torch.set_num_threads(1)
@@ -284,7 +285,8 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     results = json.loads((run_dir / "results.json").read_text())
     results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos" / "tabletop_object_32px_v3")
     (run_dir / "results.json").write_text(json.dumps(results))
-    (run_dir / "sweep_request.json").write_text(json.dumps({"benchmark": "tabletop_object", "algo": "er"}))
+    spec = RunSpec("tabletop_object", "er", 0, "smoke")
+    (run_dir / "sweep_request.json").write_text(json.dumps(spec.request()))
     running = runs / "tabletop_object" / "spread" / "default" / "seed0"
     running.mkdir(parents=True)
     (running / "results.json").write_text(json.dumps({**results, "status": "running"}))
@@ -303,6 +305,7 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     from spread.report.runs import load_runs  # the report reads the archive as it reads the runs
 
     assert [run.metrics for run in load_runs([dest]).runs] == [results["metrics"]]
+    assert run_state(spec, dest) == "complete"  # put back under a sweep's folder, the run is skipped
 
 
 def test_archive_runs_refuses_an_absolute_path_outside_the_grid_and_writes_nothing(grid, tmp_path):
