@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spread.report.aggregate import group_runs
+from spread.report.aggregate import group_runs, method_name
 from spread.report.runs import load_runs
 
 MIN_FRESH_SUCCESS = 0.8
@@ -51,14 +51,14 @@ def check(out: Path) -> tuple[list[str], bool]:
                 "| method | seeds | mean c_kk | at selection | FWT | NBT | AUC |",
                 "|:--|:-:|:-:|:-:|:-:|:-:|:-:|",
             ]
-            for algo, variant in by_algo.items():
+            for variant in by_algo.values():
                 metrics = " | ".join(  # one seed has no standard error to show
                     f"{100 * variant.metric(m)[0]:.1f}"
                     + (f" ± {100 * variant.metric(m)[1]:.1f}" if len(variant.runs) > 1 else "")
                     for m in ("fwt", "nbt", "auc")
                 )
                 lines.append(
-                    f"| {algo} | {len(variant.runs)} | {100 * fresh_success(variant):.1f} "
+                    f"| {variant.label} | {len(variant.runs)} | {100 * fresh_success(variant):.1f} "
                     f"| {100 * selection_score(variant):.1f} | {metrics} |"
                 )
             lines.append("")
@@ -75,10 +75,11 @@ def check(out: Path) -> tuple[list[str], bool]:
                 for algo in ("er", "spread"):
                     if algo in by_algo:
                         nbt = by_algo[algo].metric("nbt")[0]
-                        claim = f"{algo} forgets less than Sequential: NBT {nbt:.2f} < {seq_nbt:.2f}"
+                        name = method_name(algo)
+                        claim = f"{name} forgets less than Sequential: NBT {nbt:.2f} < {seq_nbt:.2f}"
                         verdicts.append((claim, nbt < seq_nbt))
                     else:
-                        verdicts.append((f"{algo} runs present", False))
+                        verdicts.append((f"{method_name(algo)} runs present", False))
             for name, passed in verdicts:
                 lines.append(f"- [{'x' if passed else ' '}] {name}")
                 ok &= passed
@@ -93,7 +94,8 @@ def check(out: Path) -> tuple[list[str], bool]:
                         diffs = ", ".join(
                             f"{m.upper()} {round(gap, 1) + 0.0:+.1f}" for m, gap in gaps.items()
                         )
-                        lines.append(f"- as measured, SPREAD − {rival}: {diffs} (percentage points)")
+                        name = method_name(rival)
+                        lines.append(f"- as measured, SPREAD − {name}: {diffs} (percentage points)")
             lines.append("")
     return lines, ok
 

@@ -11,6 +11,7 @@ import pytest
 from spread.benchmarks import demo_cache_name
 from spread.cli import main
 from spread.demo import DEMO_ALGOS, DEMO_BENCHMARK
+from spread.report.aggregate import method_name
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -26,7 +27,7 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     printed = capsys.readouterr().out
     assert "Table I" in printed and "preset smoke" in printed
     for algo in DEMO_ALGOS:
-        assert f"| {algo} |" in printed
+        assert f"| {method_name(algo)} |" in printed
         results = out / "runs" / DEMO_BENCHMARK / algo / "default" / "seed0" / "results.json"
         assert json.loads(results.read_text())["status"] == "complete"
     demo_files = sorted((data / demo_cache_name(DEMO_BENCHMARK, 32)).glob("*.hdf5"))

@@ -39,11 +39,11 @@ def grid(tmp_path_factory):
 def test_check_validation_lists_every_method_and_each_criterion(grid):
     lines, ok = load_script("check_validation").check(grid)
     text = "\n".join(lines)
-    for algo in ("sequential", "er", "spread"):
-        assert f"| {algo} | 1 |" in text
+    for name in ("Sequential", "ER", "SPREAD"):
+        assert f"| {name} | 1 |" in text
     assert "freshly learned tasks succeed" in text and "Sequential forgets" in text
-    assert "er forgets less than Sequential" in text and "spread forgets less than Sequential" in text
-    assert "SPREAD − er" in text
+    assert "ER forgets less than Sequential" in text and "SPREAD forgets less than Sequential" in text
+    assert "SPREAD − ER" in text
     assert "±" not in text and "-0.0" not in text  # one seed: no standard error, and no signed zero
     assert ok == all("- [x]" in line for line in lines if line.startswith("- ["))
 
@@ -55,8 +55,8 @@ def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
     )
     selected = np.mean([max(curve) for curve in results["curves"]])
     fresh = np.mean([row[k] for k, row in enumerate(results["success_matrix"])])
-    row = next(line for line in script.check(grid)[0] if line.startswith("| sequential |"))
-    assert row.startswith(f"| sequential | 1 | {100 * fresh:.1f} | {100 * selected:.1f} |")
+    row = next(line for line in script.check(grid)[0] if line.startswith("| Sequential |"))
+    assert row.startswith(f"| Sequential | 1 | {100 * fresh:.1f} | {100 * selected:.1f} |")
 
 
 def probe(run_dir, *flags):

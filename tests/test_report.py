@@ -119,9 +119,9 @@ def test_table_numbers_are_mean_and_stderr_over_seeds(runs_root: Path) -> None:
     groups = group_runs(loaded.runs, default_config=default_config)
     assert len(groups) == 1
     table = main_table(groups[0])
-    assert table.row_labels == ["sequential", "er", "spread"]
+    assert table.row_labels == ["Sequential", "ER", "SPREAD"]  # the paper's names and order
     assert table.column_groups == ["tabletop_object", "tabletop_goal"]  # the paper's order
-    for row, algo in zip(table.cells, table.row_labels):
+    for row, algo in zip(table.cells, ["sequential", "er", "spread"]):
         for j, (benchmark, metric) in enumerate(table.columns):
             values = [synthetic_results(algo, s, benchmark)["metrics"][metric] for s in range(3)]
             expected_se = np.std(values, ddof=1) / math.sqrt(3)
@@ -158,12 +158,12 @@ def test_cells_of_one_seed_show_no_error_and_latex_parentheses_balance(tmp_path:
     table = main_table(group_runs(load_runs([root]).runs, default_config=default_config)[0])
     md, tex = to_markdown(table), to_latex(table)
     rows = {line.split(" | ")[0][2:]: line for line in md.splitlines() if line.startswith("| ")}
-    er_row, sequential_row = rows["er"], rows["sequential"]
+    er_row, sequential_row = rows["ER"], rows["Sequential"]
     assert "±" in er_row and "(n=" not in er_row  # two seeds: the common count
     assert "±" not in sequential_row and sequential_row.count("(n=1)") == 3  # one seed: its value alone
-    sequential_tex = next(line for line in tex.splitlines() if line.startswith("sequential &"))
+    sequential_tex = next(line for line in tex.splitlines() if line.startswith("Sequential &"))
     assert r"\pm" not in sequential_tex and "(n=1)" in sequential_tex
-    er_tex = next(line for line in tex.splitlines() if line.startswith("er &"))
+    er_tex = next(line for line in tex.splitlines() if line.startswith("ER &"))
     assert er_tex.count(r"($\pm$") == 3
     for line in (sequential_tex, er_tex):
         assert line.count("(") == line.count(")"), line
@@ -203,13 +203,13 @@ def test_ablations_are_their_own_rows_labelled_by_differing_keys(runs_root: Path
         write_run(runs_root, synthetic_results("spread", seed, config=no_image), tag="algo.lambda_image=0")
     report = build_report([runs_root], tmp_path / "report", figures=False, default_config=default_config)
     (output,) = report.groups
-    assert output.main.row_labels == ["sequential", "er", "spread"]  # ablations stay out of Table I
+    assert output.main.row_labels == ["Sequential", "ER", "SPREAD"]  # ablations stay out of Table I
     titles = [t.title for t in output.ablations]
     assert any("(rank)" in t for t in titles) and any("(loss components)" in t for t in titles)
     rank_table = next(t for t in output.ablations if "(rank)" in t.title)
-    assert rank_table.row_labels == ["spread (default: rank=48)", "spread (rank=16)"]
+    assert rank_table.row_labels == ["SPREAD (default: rank=48)", "SPREAD (rank=16)"]
     loss_table = next(t for t in output.ablations if "loss components" in t.title)
-    assert loss_table.row_labels == ["spread (default: lambda_image=0.005)", "spread (no lambda_image)"]
+    assert loss_table.row_labels == ["SPREAD (default: lambda_image=0.005)", "SPREAD (no lambda_image)"]
 
 
 def test_a_setting_the_method_never_reads_does_not_make_a_variant(tmp_path: Path) -> None:
@@ -238,7 +238,7 @@ def test_without_known_default_every_variant_is_labelled(tmp_path: Path) -> None
     write_run(root, synthetic_results("er", 0), tag="a")
     write_run(root, synthetic_results("er", 0, config=other), tag="b")
     (group,) = group_runs(load_runs([root]).runs, default_config=lambda run: None)
-    assert sorted(v.label for v in group.main_variants()) == ["er (epochs=5)", "er (epochs=9)"]
+    assert sorted(v.label for v in group.main_variants()) == ["ER (epochs=5)", "ER (epochs=9)"]
 
 
 def test_per_step_quantities_match_float64_reference() -> None:

@@ -137,9 +137,27 @@ def ablation_family(diff: dict[str, Any]) -> str:
     return "other"
 
 
-def variant_label(algo: str, diff: dict[str, Any]) -> str:
+# The names the paper's tables print; a method a user adds shows its registry key.
+PAPER_METHOD_NAMES = {
+    "sequential": "Sequential",
+    "ewc": "EWC",
+    "er": "ER",
+    "packnet": "PackNet",
+    "multitask": "Multitask",
+    "m2distill": "M2Distill",
+    "spread": "SPREAD",
+}
+
+
+def method_name(algo: str) -> str:
+    return PAPER_METHOD_NAMES.get(algo, algo)
+
+
+def variant_label(algo: str, diff: dict[str, Any], paper_name: bool = True) -> str:
+    """E.g. "SPREAD (rank=16)"; with ``paper_name=False`` "spread (rank=16)" (for folder names)."""
+    name = method_name(algo) if paper_name else algo
     if not diff:
-        return algo
+        return name
     parts = []
     for key, value in diff.items():
         leaf = key.rsplit(".", 1)[-1]
@@ -147,7 +165,7 @@ def variant_label(algo: str, diff: dict[str, Any]) -> str:
             parts.append(f"no {leaf}")
         else:
             parts.append(f"{leaf}={value}")
-    return f"{algo} ({', '.join(parts)})"
+    return f"{name} ({', '.join(parts)})"
 
 
 # Table rows and figure legends list methods in the paper's order, baselines first.
@@ -184,6 +202,11 @@ class Variant:
     @property
     def label(self) -> str:
         return variant_label(self.algo, self.diff)
+
+    @property
+    def key_label(self) -> str:
+        """The label under the method's registry key: stable in file names."""
+        return variant_label(self.algo, self.diff, paper_name=False)
 
     @property
     def family(self) -> str:

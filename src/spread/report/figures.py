@@ -22,6 +22,7 @@ from spread.report.aggregate import (  # noqa: E402
     Variant,
     forgetting_per_step,
     mean_stderr_over_seeds,
+    method_name,
     method_sort_key,
     per_task_metric,
     seen_success_per_step,
@@ -288,7 +289,7 @@ def ablation_figure(group, benchmark, algo, family, variants, out_dir):
     ax.set_ylim(min(0, ax.get_ylim()[0]), max(100, ax.get_ylim()[1]))
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(f"Ablation of {algo}: {family} — {benchmark}\n{_subtitle(group)}", fontsize=10)
+    ax.set_title(f"Ablation of {method_name(algo)}: {family} — {benchmark}\n{_subtitle(group)}", fontsize=10)
     return _save(fig, out_dir, f"ablation_{benchmark}_{algo}_{family.replace(' ', '_')}")
 
 

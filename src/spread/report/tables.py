@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from spread.report.aggregate import ReportGroup, Variant, comparable_config, method_sort_key
+from spread.report.aggregate import ReportGroup, Variant, comparable_config, method_name, method_sort_key
 from spread.report.runs import METRIC_NAMES
 
 HIGHER_IS_BETTER = {"fwt": True, "nbt": False, "auc": True}
@@ -96,8 +96,8 @@ def ablation_tables(group: ReportGroup) -> list[Table]:
     for (benchmark, algo, family), variants in sorted(group.ablations().items()):
         cells = [[_cell(v, metric) for metric in METRIC_NAMES] for v in variants]
         table = Table(
-            title=f"Ablation ({family}) — {algo} on {benchmark}, {group.key.label}",
-            caption=_caption(group, f"Ablation of {algo}'s {family} on {benchmark}"),
+            title=f"Ablation ({family}) — {method_name(algo)} on {benchmark}, {group.key.label}",
+            caption=_caption(group, f"Ablation of {method_name(algo)}'s {family} on {benchmark}"),
             column_groups=[benchmark],
             metrics=METRIC_NAMES,
             row_labels=[ablation_row_label(v, variants) for v in variants],
@@ -115,7 +115,7 @@ def ablation_row_label(variant: Variant, rows: list[Variant]) -> str:
     keys = sorted({key for row in rows for key in row.diff})
     default = comparable_config(variant.runs[0].config) if variant.runs else {}
     values = ", ".join(f"{k.rsplit('.', 1)[-1]}={default[k]}" for k in keys if k in default)
-    return f"{variant.algo} (default{': ' + values if values else ''})"
+    return f"{method_name(variant.algo)} (default{': ' + values if values else ''})"
 
 
 def _caption(group: ReportGroup, what: str) -> str:

@@ -45,7 +45,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
         bench = get_benchmark(run.benchmark)
         policy = load_policy(policy_dir)
         embeddings = task_embeddings(cfg, bench, run.task_order)
-        folder = out_dir / run.benchmark / _safe(variant.label)
+        folder = out_dir / run.benchmark / _safe(variant.key_label)
         written = 0
         for position, task_index in enumerate(run.task_order):
             runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len)
