@@ -39,8 +39,8 @@ def grid(tmp_path_factory):
 def test_check_validation_lists_every_method_and_each_criterion(grid):
     lines, ok = load_script("check_validation").check(grid)
     text = "\n".join(lines)
-    for name in ("Sequential", "ER", "SPREAD"):
-        assert f"| {name} | 1 |" in text
+    rows = [line.split(" | ")[0] for line in lines if line.startswith("| ") and "| 1 |" in line]
+    assert rows == ["| Sequential", "| ER", "| SPREAD"]  # the paper's names, in its order
     assert "freshly learned tasks succeed" in text and "Sequential forgets" in text
     assert "ER forgets less than Sequential" in text and "SPREAD forgets less than Sequential" in text
     assert "SPREAD − ER" in text
