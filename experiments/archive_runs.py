@@ -40,6 +40,13 @@ def relative_paths(value: Any, root: Path, file: Path, key: str = "") -> Any:
     return value
 
 
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ArchiveError(f"{path}: not JSON ({error})") from None
+
+
 def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
     """Archive every complete run under ``runs`` into ``dest``; returns (archived, left out)."""
     runs = runs.resolve()
@@ -48,10 +55,7 @@ def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
         run_dir = results_path.parent
         if run_dir.is_relative_to(dest.resolve()):
             continue
-        try:
-            results = json.loads(results_path.read_text())
-        except json.JSONDecodeError as error:
-            raise ArchiveError(f"{results_path}: not JSON ({error})") from None
+        results = read_json(results_path)
         if results.get("status") != "complete":
             left_out.append(run_dir)
             continue
@@ -59,7 +63,7 @@ def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
         files = {RESULTS_FILE: relative_paths(results, runs, results_path)}
         request_path = run_dir / REQUEST_FILE
         if request_path.exists():
-            files[REQUEST_FILE] = relative_paths(json.loads(request_path.read_text()), runs, request_path)
+            files[REQUEST_FILE] = relative_paths(read_json(request_path), runs, request_path)
         target.mkdir(parents=True, exist_ok=True)
         for name, content in files.items():  # everything checked before anything is written
             (target / name).write_text(json.dumps(content, indent=1) + "\n")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from spread.report.runs import load_runs
 from spread.sweep import RunSpec, run_state
 from spread.training import run_training
 
@@ -298,12 +299,10 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     assert sorted(p.name for p in copied.iterdir()) == ["results.json", "sweep_request.json"]
     kept = json.loads((copied / "results.json").read_text())
     assert kept["config"]["data"]["demo_dir"] == "demos/tabletop_object_32px_v3"
-    kept.pop("config"), results.pop("config")
+    del kept["config"], results["config"]
     assert kept == results
     assert str(tmp_path) not in (copied / "results.json").read_text()
-
-    from spread.report.runs import load_runs  # the report reads the archive as it reads the runs
-
+    # the report reads the archive as it reads the runs
     assert [run.metrics for run in load_runs([dest]).runs] == [results["metrics"]]
     assert run_state(spec, dest) == "complete"  # put back under a sweep's folder, the run is skipped
 
@@ -318,3 +317,14 @@ def test_archive_runs_refuses_an_absolute_path_outside_the_grid_and_writes_nothi
     assert "key 'config.data.demo_dir'" in result.stderr and "outside" in result.stderr
     assert "Traceback" not in result.stderr
     assert not dest.exists()
+
+
+def test_archive_runs_names_a_corrupt_file(grid, tmp_path):
+    runs = tmp_path / "runs"
+    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    (run_dir / "results.json").write_text('{"status": "compl')
+    command = [sys.executable, str(EXPERIMENTS / "archive_runs.py"), str(runs), str(tmp_path / "archive")]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1 and "results.json: not JSON" in result.stderr
+    assert "Traceback" not in result.stderr
