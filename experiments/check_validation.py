@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spread.report.aggregate import group_runs, method_name, method_sort_key
+from spread.report.aggregate import group_runs, in_paper_order, method_name
 from spread.report.runs import load_runs
 
 MIN_FRESH_SUCCESS = 0.8
@@ -45,7 +45,7 @@ def check(out: Path) -> tuple[list[str], bool]:
         lines += [f"## {group.key.label}", ""]
         for benchmark in group.benchmarks:
             variants = [v for v in group.main_variants() if v.benchmark == benchmark and v.runs]
-            by_algo = {v.algo: v for v in sorted(variants, key=lambda v: method_sort_key(v.label))}
+            by_algo = {v.algo: v for v in in_paper_order(variants)}
             lines += [
                 f"### {benchmark}",
                 "",

@@ -188,6 +188,10 @@ def method_sort_key(label: str) -> tuple[int, str]:
     return (position, label)
 
 
+def in_paper_order(variants: list[Variant]) -> list[Variant]:
+    return sorted(variants, key=lambda v: method_sort_key(v.label))
+
+
 @dataclass
 class Variant:
     """One method variant on one benchmark: the seeds that are averaged together."""

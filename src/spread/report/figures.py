@@ -21,6 +21,7 @@ from spread.report.aggregate import (  # noqa: E402
     ReportGroup,
     Variant,
     forgetting_per_step,
+    in_paper_order,
     mean_stderr_over_seeds,
     method_name,
     method_sort_key,
@@ -65,10 +66,6 @@ def _colors(labels: list[str]) -> dict[str, tuple]:
             position, spare = spare, spare + 1
         colors[label] = cmap(position % 10)
     return colors
-
-
-def _ordered(variants: list[Variant]) -> list[Variant]:
-    return sorted(variants, key=lambda v: method_sort_key(v.label))
 
 
 def _seeds_text(variant: Variant, label: str | None = None) -> str:
@@ -298,7 +295,7 @@ def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:
     written: list[Path] = []
     main = group.main_variants()
     for benchmark in group.benchmarks:
-        variants = _ordered([v for v in main if v.benchmark == benchmark and v.runs])
+        variants = in_paper_order([v for v in main if v.benchmark == benchmark and v.runs])
         for make in (success_per_step_figure, fwt_per_step_figure, nbt_per_step_figure,
                      success_matrix_figure, drift_figure):  # fmt: skip
             written += make(group, benchmark, variants, out_dir)
