@@ -49,11 +49,11 @@ def read_json(path: Path) -> Any:
 
 def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
     """Archive every complete run under ``runs`` into ``dest``; returns (archived, left out)."""
-    runs = runs.resolve()
+    runs, inside = runs.resolve(), dest.resolve()
     archived, left_out = [], []
     for results_path in sorted(runs.rglob(RESULTS_FILE)):
         run_dir = results_path.parent
-        if run_dir.is_relative_to(dest.resolve()):
+        if run_dir.is_relative_to(inside):  # an archive kept inside the grid's folder
             continue
         results = read_json(results_path)
         if results.get("status") != "complete":
