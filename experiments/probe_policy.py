@@ -22,7 +22,9 @@ score of the checkpoint that was kept. The selection replay can only match where
 end-of-task step leaves the policy as selected: before EWC's Fisher pass restored the BatchNorm
 statistics it moved (December 2026), it did not. A replay runs on the CPU with the run's worker
 count (``eval.n_envs``); it is exact for a run trained on the CPU (checked on grid 4), not promised
-for one trained on a GPU.
+for one trained on a GPU. Runs whose results.json has ``eval_action_draws: per_episode`` drew each
+episode's actions from its own stream, so their entries do not depend on that worker count;
+older runs are replayed with the shared stream they used.
 A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused.
 
 ``--bn-draws N``: how much of the selected score is the BatchNorm statistics. The policy is
@@ -110,10 +112,17 @@ def main() -> None:
     embeddings = task_embeddings(cfg, bench, order)
     policy = load_policy(policy_dir)
 
+    # runs written before per-episode action streams drew from torch's global stream (replays of
+    # those must use the run's worker count, which decided how the draws interleaved)
+    per_episode = results.get("eval_action_draws") == "per_episode"
+
     def success(scene: int, instruction: int, seed: int, init_ids=None, n_workers: int = 0) -> float:
         torch.manual_seed(seed)
+        runner = PolicyRunner(
+            policy, embeddings[instruction], cfg.data.seq_len, seed=seed if per_episode else None
+        )
         result = evaluate(
-            PolicyRunner(policy, embeddings[instruction], cfg.data.seq_len), bench, order[scene],
+            runner, bench, order[scene],
             range(args.episodes) if init_ids is None else init_ids, n_workers=n_workers,
             image_size=cfg.data.image_size, max_steps=cfg.eval.max_steps or None, seed=seed,
         )  # fmt: skip

@@ -377,11 +377,70 @@ def test_policy_runner_in_lockstep_batches(pool, torch):
     assert len(runner._histories) == 1
 
 
+class NoisyGMMPolicy(RecordingPolicy):
+    """Stochastic duck-typed policy: a 2-mode GMM around go-right, sampled with ``sample_gmm``."""
+
+    def act(self, batch, generator=None):
+        import torch
+        from torch import distributions as D
+
+        from spread.models import sample_gmm
+
+        self.batches.append(batch)
+        n = batch["joint_states"].shape[0]
+        joints = batch["joint_states"][:, -1]
+        loc = torch.zeros(n, 2, 7)
+        loc[:, 0, 0] = torch.clamp(20 * (joints[:, 1] - joints[:, 0]), -1, 1)
+        loc[:, 1, 0] = 0.5
+        components = D.Independent(D.Normal(loc, torch.full_like(loc, 0.3)), 1)
+        dist = D.MixtureSameFamily(D.Categorical(logits=torch.tensor([1.0, 0.0]).expand(n, 2)), components)
+        return sample_gmm(dist, generator).abs()  # never left of 0, where ToyEnv has no image
+
+
+def test_policy_runner_seed_makes_actions_independent_of_batching(pool, torch):
+    """Same seed: an episode takes the same actions alone, in lockstep with others, in any order."""
+
+    def actions_by_init_state(ids, n_workers, seed):
+        taken: dict[int, list] = {}
+
+        class Recorder:
+            runner = PolicyRunner(NoisyGMMPolicy(), torch.zeros(4), seq_len=3, seed=seed)
+
+            def reset(self):
+                self.runner.reset()
+
+            def __call__(self, obs_batch):
+                actions = self.runner(obs_batch)
+                for init_id, action in zip(obs_batch["init_state"], actions):
+                    taken.setdefault(int(init_id), []).append(action.copy())
+                return actions
+
+        torch.manual_seed(0)  # the global stream, for the runs without a seed
+        evaluate(Recorder(), ToyBench(), 0, ids, n_workers=n_workers, image_size=4, max_steps=12, pool=pool)
+        return {k: np.stack(v) for k, v in taken.items()}
+
+    from spread.evaluation import PolicyRunner
+
+    alone = actions_by_init_state([0, 1, 2, 3], 0, seed=11)
+    side_by_side = actions_by_init_state([3, 1, 2, 0], 3, seed=11)
+    for init_id in range(4):
+        np.testing.assert_array_equal(alone[init_id], side_by_side[init_id])
+    assert not np.array_equal(alone[0][:3], alone[1][:3])  # each episode has its own stream
+    other_seed = actions_by_init_state([0], 0, seed=12)
+    assert not np.array_equal(alone[0][:3], other_seed[0][:3])
+    # without a seed the episodes share torch's global stream, which batching interleaves
+    unseeded_alone = actions_by_init_state([0, 1, 2, 3], 0, seed=None)
+    unseeded_batched = actions_by_init_state([0, 1, 2, 3], 3, seed=None)
+    assert not all(np.array_equal(unseeded_alone[k], unseeded_batched[k]) for k in range(4))
+
+
 def test_policy_runner_errors(torch):
     from spread.evaluation import PolicyRunner
 
     with pytest.raises(ValueError, match="seq_len"):
         PolicyRunner(RecordingPolicy(), torch.zeros(4), seq_len=0)
+    with pytest.raises(TypeError, match="RecordingPolicy.act takes no `generator`.*seed=None"):
+        PolicyRunner(RecordingPolicy(), torch.zeros(4), seed=0)
     with pytest.raises(ValueError, match="text_embedding"):
         PolicyRunner(RecordingPolicy(), torch.zeros(2, 4))
 

@@ -164,6 +164,21 @@ def test_act_shape_reproducible_and_keeps_training_mode(policy):
     torch.testing.assert_close(a1, a3)
 
 
+def test_per_row_generators_make_each_row_independent_of_its_batch(policy):
+    """With one generator per row, a row's action is what it gets alone: batching cannot change it."""
+    policy.eval()
+    batch = make_batch(policy.config, n=3, length=2)
+    together = policy.act(batch, generator=[torch.Generator().manual_seed(s) for s in (7, 8, 9)])
+    for row, s in enumerate((7, 8, 9)):
+        alone = policy.act({k: v[row : row + 1] for k, v in batch.items()}, torch.Generator().manual_seed(s))
+        torch.testing.assert_close(together[row : row + 1], alone, atol=1e-5, rtol=1e-5)
+    # a row's stream moves on only with that row's draws
+    shared = policy.act(batch, generator=torch.Generator().manual_seed(7))
+    assert not torch.allclose(shared[1:], together[1:])
+    with pytest.raises(ValueError, match="one generator per row.*N = 2.*batch shape is \\(3,\\)"):
+        policy.act(batch, generator=[torch.Generator(), torch.Generator()])
+
+
 def test_act_uses_only_the_last_step_distribution(policy):
     policy.eval()
     batch = make_batch(policy.config, n=2, length=3)

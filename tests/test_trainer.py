@@ -13,8 +13,8 @@ torch.set_num_threads(1)
 BENCH = "tabletop_object"
 TOP_KEYS = {
     "schema_version", "status", "benchmark", "algo", "seed", "preset", "protocol", "model_selection",
-    "official", "config", "task_order", "tasks", "success_matrix", "curves", "curve_epochs", "metrics",
-    "losses", "drift", "timings", "versions",
+    "official", "eval_action_draws", "config", "task_order", "tasks", "success_matrix", "curves",
+    "curve_epochs", "metrics", "losses", "drift", "timings", "versions",
 }  # fmt: skip
 ALGO_TERMS = {
     "sequential": set(),

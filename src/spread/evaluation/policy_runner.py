@@ -11,10 +11,17 @@ positions the policy never saw. Episodes whose windows differ in length are sent
 length. A policy with ``encode_tokens``/``act_from_tokens`` (``ResNetTPolicy``) has each new frame
 encoded once and its tokens queued, as LIBERO does; any other policy gets observation windows
 through ``act``.
+
+With ``seed``, each episode draws its actions from its own generator, seeded from ``seed`` and
+the episode's init state (``episode_seed(..., POLICY_STREAM)``) and passed to the policy as
+``generator=[one per row]``: a stochastic policy then takes the same actions in an episode
+whether it runs alone (``n_workers=0``) or beside 19 others, and in any order. Without ``seed``
+the policy draws from torch's global stream, which batching interleaves across episodes.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections import deque
 from collections.abc import Sequence
 
@@ -23,6 +30,7 @@ import torch
 
 from spread.benchmarks.base import ACTION_DIM, OBS_KEYS
 from spread.data.hdf5 import is_image_key
+from spread.evaluation.rollout import POLICY_STREAM, episode_seed
 
 
 class PolicyRunner:
@@ -35,6 +43,7 @@ class PolicyRunner:
         seq_len: int = 10,
         device: str | torch.device = "cpu",
         obs_keys: Sequence[str] = OBS_KEYS,
+        seed: int | None = None,
     ):
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1; got {seq_len}")
@@ -51,12 +60,22 @@ class PolicyRunner:
         self.seq_len = seq_len
         self.obs_keys = tuple(obs_keys)
         self._histories: dict[int, deque] = {}
+        self._generators: dict[int, torch.Generator] = {}
         # queue per-step tokens instead of re-encoding every frame of every window
         self.caches_tokens = hasattr(policy, "encode_tokens") and hasattr(policy, "act_from_tokens")
+        self.seed = seed
+        if seed is not None:
+            act = policy.act_from_tokens if self.caches_tokens else policy.act
+            if "generator" not in inspect.signature(act).parameters:
+                raise TypeError(
+                    f"{type(policy).__name__}.{act.__name__} takes no `generator`, so per-episode "
+                    "action streams (seed=...) cannot reach it; give it one or pass seed=None"
+                )
 
     def reset(self) -> None:
         """Forget all episodes (``evaluate`` calls this before its first step)."""
         self._histories.clear()
+        self._generators.clear()
 
     def __call__(self, obs_batch: dict) -> np.ndarray:
         missing = [key for key in self.obs_keys if key not in obs_batch]
@@ -64,6 +83,7 @@ class PolicyRunner:
             raise KeyError(f"observation batch lacks {missing}; it has {sorted(obs_batch)}")
         n = len(obs_batch[self.obs_keys[0]])
         episodes = [int(e) for e in obs_batch.get("episode", range(n))]
+        init_states = [int(i) for i in obs_batch.get("init_state", episodes)]
         steps = obs_batch.get("step")
         was_training = getattr(self.policy, "training", False)
         if hasattr(self.policy, "eval"):
@@ -79,24 +99,31 @@ class PolicyRunner:
                 for row, episode in enumerate(episodes):
                     if episode not in self._histories or (steps is not None and int(steps[row]) == 0):
                         self._histories[episode] = deque(maxlen=self.seq_len)
+                        if self.seed is not None:
+                            stream = episode_seed(self.seed, init_states[row], POLICY_STREAM)
+                            self._generators[episode] = torch.Generator().manual_seed(stream)
                     self._histories[episode].append(entries[row])
                 # episodes absent from this batch have ended (evaluate sends every running episode)
                 for episode in set(self._histories) - set(episodes):
                     del self._histories[episode]
+                    self._generators.pop(episode, None)
                 actions = torch.empty(n, ACTION_DIM)
                 by_length: dict[int, list[int]] = {}
                 for row, episode in enumerate(episodes):
                     by_length.setdefault(len(self._histories[episode]), []).append(row)
                 for rows in by_length.values():
                     windows = [self._histories[episodes[row]] for row in rows]
+                    draws = {}
+                    if self.seed is not None:
+                        draws["generator"] = [self._generators[episodes[row]] for row in rows]
                     if self.caches_tokens:
                         tokens = {
                             name: torch.stack([torch.cat([step[name] for step in w]) for w in windows])
                             for name in windows[0][0]
                         }
-                        out = self.policy.act_from_tokens(tokens)
+                        out = self.policy.act_from_tokens(tokens, **draws)
                     else:
-                        out = self.policy.act(self.make_batch(windows))
+                        out = self.policy.act(self.make_batch(windows), **draws)
                     out = torch.as_tensor(out).detach().float().cpu()
                     expected = (len(rows), ACTION_DIM)
                     if out.shape != expected:

@@ -63,13 +63,21 @@ class EvalResult:
 # ------------------------------------------------------------------ the env side (shared by both paths)
 
 
-def _episode_seed(seed: int, init_id: int) -> int:
-    # depends on the init state only, so an episode is the same whichever env runs it, in any order
-    return int(np.random.SeedSequence([seed, init_id]).generate_state(1)[0])
+ENV_STREAM, POLICY_STREAM = 0, 1
+
+
+def episode_seed(seed: int, init_id: int, stream: int = ENV_STREAM) -> int:
+    """The seed of one episode's env reset (``ENV_STREAM``) or action draws (``POLICY_STREAM``).
+
+    It depends on the evaluation's seed and the init state only, so an episode is the same
+    whichever env runs it, in any order, beside any number of other episodes.
+    """
+    entropy = [seed, init_id] if stream == ENV_STREAM else [seed, init_id, stream]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 def _reset_episode(env, init_id: int, settle_steps: int, seed: int) -> dict:
-    obs, _ = env.reset(seed=_episode_seed(seed, init_id), options={"init_state": init_id})
+    obs, _ = env.reset(seed=episode_seed(seed, init_id), options={"init_state": init_id})
     no_op = np.zeros(ACTION_DIM, dtype=np.float32)  # LIBERO's settle action: all zeros
     for _ in range(settle_steps):
         obs, *_ = env.step(no_op)
@@ -352,9 +360,10 @@ def evaluate(
 
     ``policy_fn(obs_batch) -> (n, 7)`` is called once per lockstep step with the n running
     episodes: ``obs_batch`` maps each observation key to an array stacked over episodes, plus
-    ``episode`` (n,) (index of the episode in ``init_state_ids``) and ``step`` (n,) (0 at an
-    episode's first call), so a stateful policy can keep per-episode histories. If it has a
-    ``reset()`` method, that is called first. ``init_state_ids`` defaults to the first
+    ``episode`` (n,) (index of the episode in ``init_state_ids``), ``init_state`` (n,) (its init
+    state) and ``step`` (n,) (0 at an episode's first call), so a stateful policy can keep
+    per-episode histories. If it has a ``reset()`` method, that is called first.
+    ``init_state_ids`` defaults to the first
     ``n_episodes`` evaluation init states (LIBERO: 20); ``max_steps`` / ``settle_steps`` default to
     the benchmark's. ``video_episodes`` lists episodes whose agentview frames to return (upright).
     """
@@ -430,6 +439,7 @@ def evaluate(
             batch = _stack_obs([observations[i] for i in active])
             batch["episode"] = np.array([running[i] for i in active], dtype=np.int64)
             batch["step"] = np.array([lengths[running[i]] for i in active], dtype=np.int64)
+            batch["init_state"] = np.array([init_ids[running[i]] for i in active], dtype=np.int64)
             actions = _check_actions(policy_fn(batch), len(active))
             calls += 1
             action_of = {running[i]: action for i, action in zip(active, actions)}

@@ -8,10 +8,15 @@ cloning loss is ``-log_prob(action)``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import distributions as D
 from torch import nn
+
+# one stream for the whole batch, or one per row of a (N,) batch (see sample_gmm)
+Generators = torch.Generator | Sequence[torch.Generator] | None
 
 # robomimic's "low-noise evaluation" replaces every learned scale by this constant.
 LOW_NOISE_STD = 1e-4
@@ -64,21 +69,43 @@ class GMMHead(nn.Module):
         return D.MixtureSameFamily(D.Categorical(logits=logits, validate_args=False), components)
 
 
-def sample_gmm(dist: D.MixtureSameFamily, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_gmm(dist: D.MixtureSameFamily, generator: Generators = None) -> torch.Tensor:
     """One sample per batch element, like ``dist.sample()`` but reproducible through ``generator``.
 
     ``torch.distributions`` cannot take a generator; evaluation wants the same rollouts for the
-    same seed whatever else drew random numbers meanwhile.
+    same seed whatever else drew random numbers meanwhile. A sequence of generators, one per row
+    of a ``(N,)`` batch, draws each row from its own stream, so a row's sample does not depend on
+    which other rows share the batch (an evaluation episode's actions then do not depend on how
+    many episodes run side by side).
     """
     probs = dist.mixture_distribution.probs  # (..., K)
     normal = dist.component_distribution.base_dist
+    if generator is None or isinstance(generator, torch.Generator):
+        return _draw(probs, normal.loc, normal.scale, generator)
+    generators = list(generator)
+    if probs.ndim != 2 or len(generators) != probs.shape[0]:
+        raise ValueError(
+            f"one generator per row needs a (N,) batch of N = {len(generators)}; "
+            f"the mixture's batch shape is {tuple(probs.shape[:-1])}"
+        )
+    rows = [
+        _draw(probs[i : i + 1], normal.loc[i : i + 1], normal.scale[i : i + 1], g)
+        for i, g in enumerate(generators)
+    ]
+    return torch.cat(rows)
+
+
+def _draw(
+    probs: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, generator: torch.Generator | None
+) -> torch.Tensor:
+    """A mode per batch element from ``probs`` (..., K), then a Gaussian draw of that mode."""
     batch_shape = probs.shape[:-1]
     # A generator only draws on its own device (a CPU generator can drive a CUDA policy).
     draw_device = generator.device if generator is not None else probs.device
     flat_probs = probs.reshape(-1, probs.shape[-1]).to(draw_device)
     modes = torch.multinomial(flat_probs, 1, generator=generator).view(batch_shape).to(probs.device)
-    index = modes[..., None, None].expand(*batch_shape, 1, normal.loc.shape[-1])
-    loc = normal.loc.gather(-2, index).squeeze(-2)
-    scale = normal.scale.gather(-2, index).squeeze(-2)
+    index = modes[..., None, None].expand(*batch_shape, 1, loc.shape[-1])
+    loc = loc.gather(-2, index).squeeze(-2)
+    scale = scale.gather(-2, index).squeeze(-2)
     noise = torch.randn(loc.shape, generator=generator, device=draw_device, dtype=loc.dtype)
     return loc + scale * noise.to(loc.device)

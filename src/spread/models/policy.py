@@ -18,7 +18,7 @@ import torch
 from torch import distributions as D
 from torch import nn
 
-from spread.models.gmm import GMMHead, mlp, sample_gmm
+from spread.models.gmm import Generators, GMMHead, mlp, sample_gmm
 from spread.models.resnet import FiLMResNetEncoder
 
 MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
@@ -346,7 +346,7 @@ class ResNetTPolicy(nn.Module):
 
     @torch.no_grad()
     def act_from_tokens(
-        self, tokens: Mapping[str, torch.Tensor], generator: torch.Generator | None = None
+        self, tokens: Mapping[str, torch.Tensor], generator: Generators = None
     ) -> torch.Tensor:
         """Action ``(N, A)`` for the last step from cached ``encode_tokens`` output (eval mode).
 
@@ -363,9 +363,7 @@ class ResNetTPolicy(nn.Module):
             self.train(was_training)
 
     @torch.no_grad()
-    def act(
-        self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None
-    ) -> torch.Tensor:
+    def act(self, batch: Mapping[str, torch.Tensor], generator: Generators = None) -> torch.Tensor:
         """Action ``(N, A)`` for the last time step, sampled as LIBERO evaluates (see docs/policy.md)."""
         was_training = self.training
         self.eval()

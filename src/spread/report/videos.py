@@ -1,8 +1,9 @@
 """Rollout videos (mp4) of each method's final policy on every task of its stream.
 
 The final policy is the one the trainer saved after the last stage (``policies/stage_<last>``);
-each task is rolled out from its first evaluation init state, the same fixed start the success
-matrix uses. Only the first seed of each method variant is filmed.
+each task is rolled out from its first evaluation init state with the seed of the success
+matrix's last row, so the film is that row's first episode (same env reset, same action draws).
+Only the first seed of each method variant is filmed.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, evaluate, save_video
     from spread.training.checkpoint import load_policy
-    from spread.training.trainer import load_run_config, task_embeddings
+    from spread.training.trainer import load_run_config, matrix_eval_seed, task_embeddings
 
     notes = []
     for variant in variants:
@@ -44,15 +45,17 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
             continue
         bench = get_benchmark(run.benchmark)
         policy = load_policy(policy_dir)
+        last_stage = int(policy_dir.name.split("_")[-1])
         embeddings = task_embeddings(cfg, bench, run.task_order)
         folder = out_dir / run.benchmark / _safe(variant.key_label)
         written = 0
         for position, task_index in enumerate(run.task_order):
-            runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len)
-            torch.manual_seed(cfg.seed)
+            seed = matrix_eval_seed(cfg.seed, position, last_stage)
+            runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len, seed=seed)
+            torch.manual_seed(seed)
             result = evaluate(
                 runner, bench, task_index, [0], n_workers=0, image_size=cfg.data.image_size,
-                max_steps=cfg.eval.max_steps or None, seed=cfg.seed, video_episodes=[0],
+                max_steps=cfg.eval.max_steps or None, seed=seed, video_episodes=[0],
             )  # fmt: skip
             outcome = "success" if result.successes[0] else "failure"
             save_video(result.videos[0], folder / f"task{position + 1}_{outcome}.mp4", fps=fps)

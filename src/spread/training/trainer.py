@@ -348,6 +348,9 @@ class Trainer:
             "protocol": {"name": cfg.protocol.name, "n_pretrain": cfg.protocol.n_pretrain},
             "model_selection": cfg.eval.model_selection,
             "official": cfg.eval.model_selection == "official",
+            # each evaluation episode draws its actions from its own stream (PolicyRunner's seed);
+            # runs without this key drew from one stream shared across episodes (before 2026-12-15)
+            "eval_action_draws": "per_episode",
             "config": cfg.to_dict(),
             "task_order": list(self.task_order),
             "tasks": [{"index": t.index, "name": t.name, "language": t.language} for t in tasks],
@@ -381,7 +384,7 @@ class Trainer:
         cfg = self.cfg
         task = self.task_order[position]
         policy = self.method.eval_policy(policy, stage, self.ctx)
-        runner = PolicyRunner(policy, self.embeddings[position], cfg.data.seq_len, self.device)
+        runner = PolicyRunner(policy, self.embeddings[position], cfg.data.seq_len, self.device, seed=seed)
         started = time.perf_counter()
         devices = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):  # evaluation never perturbs the training RNG stream
