@@ -2,7 +2,8 @@
 
 The final policy is the one the trainer saved after the last stage (``policies/stage_<last>``);
 each task is rolled out from its first evaluation init state with the seed of the success
-matrix's last row, so the film is that row's first episode (same env reset, same action draws).
+matrix's last row, so the film is that row's first episode (same env reset, same action draws,
+for runs whose results.json says ``eval_action_draws: per_episode``).
 Only the first seed of each method variant is filmed.
 """
 
