@@ -1,19 +1,23 @@
 """Check the pipeline-validation experiment's criteria (issue 6) on a folder of runs.
 
-    python experiments/check_validation.py runs/validation
+    python experiments/check_validation.py runs/validation [--out DIR]
 
 Criteria, per suite: freshly learned tasks succeed (mean over methods, seeds and tasks of c_kk
 >= 0.8, also listed per method), Sequential forgets (NBT >= 0.3), ER and SPREAD forget less than
 Sequential. SPREAD against ER and M2Distill is reported as measured, not judged. Writes
-OUT/report/validation.md and exits 1 when a criterion fails.
+validation.md into DIR (default: RUNS/report) and exits 1 when a criterion fails.
 
 Beside each method's mean c_kk stands its mean selection score: the best point of each task's
 curve, the score that picked the checkpoint c_kk re-evaluates. The best of several noisy
 evaluations is optimistic, so the gap between the two is the selection's optimism, not forgetting.
+
+Under each suite's table, one row per run gives what those means are made of: the diagonal c_kk,
+the selection score of each task, the last row of the success matrix (each one evaluation).
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -36,6 +40,27 @@ def fresh_success(variant) -> float:
 def selection_score(variant) -> float:
     """Mean over seeds and tasks of the best curve point (ties keep the earliest: the same value)."""
     return float(np.mean([np.mean([max(curve) for curve in run.curves]) for run in variant.runs]))
+
+
+def _rates(values) -> str:
+    return ", ".join(f"{v:.2f}" for v in values)
+
+
+def per_run_lines(variants) -> list[str]:
+    """One Markdown row per run: c_kk per task, selection scores, last row, mean c_kk, FWT/NBT/AUC."""
+    lines = [
+        "| method | seed | c_kk | selection scores | last row | mean c_kk | FWT | NBT | AUC |",
+        "|:--|:-:|:-:|:-:|:-:|:-:|:-:|:-:|:-:|",
+    ]
+    for variant in variants:
+        for run in sorted(variant.runs, key=lambda r: r.seed):
+            diagonal = [run.success_matrix[k][k] for k in range(run.n_tasks)]
+            metrics = " | ".join(f"{run.metrics[m] + 0.0:.2f}" for m in ("fwt", "nbt", "auc"))
+            lines.append(
+                f"| {variant.label} | {run.seed} | {_rates(diagonal)} | {_rates(max(c) for c in run.curves)} "
+                f"| {_rates(run.success_matrix[-1])} | {np.mean(diagonal):.2f} | {metrics} |"
+            )
+    return lines
 
 
 def check(out: Path) -> tuple[list[str], bool]:
@@ -62,7 +87,7 @@ def check(out: Path) -> tuple[list[str], bool]:
                     f"| {variant.label} | {len(variant.runs)} | {100 * fresh_success(variant):.1f} "
                     f"| {100 * selection_score(variant):.1f} | {metrics} |"
                 )
-            lines.append("")
+            lines += ["", *per_run_lines(by_algo.values()), ""]
             fresh = float(np.mean([fresh_success(v) for v in by_algo.values()])) if by_algo else float("nan")
             verdicts = [(f"freshly learned tasks succeed: mean c_kk = {fresh:.2f} >= {MIN_FRESH_SUCCESS}",
                          fresh >= MIN_FRESH_SUCCESS)]  # fmt: skip
@@ -102,15 +127,20 @@ def check(out: Path) -> tuple[list[str], bool]:
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) != 1:
-        print(__doc__, file=sys.stderr)
-        return 2
-    out = Path(argv[0])
-    lines, ok = check(out)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("runs", type=Path, help="a folder of runs (a sweep's --out, or an archive of them)")
+    parser.add_argument("--out", type=Path, help="where validation.md goes (default: RUNS/report)")
+    args = parser.parse_args(argv)
+    if not args.runs.is_dir():
+        parser.error(f"{args.runs} is not a folder")
+    lines, ok = check(args.runs)
     text = "\n".join(lines) + "\n"
     print(text)
-    (out / "report").mkdir(parents=True, exist_ok=True)
-    (out / "report" / "validation.md").write_text(text)
+    out = args.out or args.runs / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "validation.md").write_text(text)
     print("all criteria met" if ok else "SOME CRITERIA FAILED")
     return 0 if ok else 1
 

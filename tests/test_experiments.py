@@ -60,6 +60,36 @@ def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
     assert row.startswith(f"| Sequential | 1 | {100 * fresh:.1f} | {100 * selected:.1f} |")
 
 
+def test_check_validation_lists_each_run_under_its_suite(grid, tmp_path):
+    script = load_script("check_validation")
+    results = json.loads((grid / "tabletop_object" / "er" / "default" / "seed0" / "results.json").read_text())
+    matrix, curves = results["success_matrix"], results["curves"]
+    row = next(line for line in script.check(grid)[0] if line.startswith("| ER | 0 |"))
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[2] == ", ".join(f"{matrix[k][k]:.2f}" for k in range(len(matrix)))
+    assert cells[3] == ", ".join(f"{max(c):.2f}" for c in curves)
+    assert cells[4] == ", ".join(f"{v:.2f}" for v in matrix[-1])
+    assert cells[6:] == [f"{results['metrics'][m]:.2f}" for m in ("fwt", "nbt", "auc")]
+    # --out keeps the runs folder as it was (an archive in the repository stays untouched)
+    before = sorted(p.relative_to(grid) for p in grid.rglob("*"))
+    out = tmp_path / "check"
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "check_validation.py"), str(grid), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode in (0, 1) and (out / "validation.md").is_file(), result.stderr
+    assert sorted(p.relative_to(grid) for p in grid.rglob("*")) == before
+    missing = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "check_validation.py"), str(tmp_path / "nowhere")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert missing.returncode == 2 and "is not a folder" in missing.stderr
+
+
 def probe(run_dir, *flags):
     result = subprocess.run(
         [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1", "--episodes", "1", *flags],
