@@ -166,6 +166,9 @@ def reproduce(stage: int, results: dict, cfg, bench, learnt: list[int], success)
     print(
         f"{results['algo']} on {results['benchmark']}: the trainer's evaluations of its stage-{stage} policy"
     )
+    if results.get("eval_action_draws") == "shared_then_per_episode":
+        print("note: this run was resumed by code that draws actions per episode; evaluations after "
+              "that resume replay with the earlier shared stream and may differ")  # fmt: skip
     differs = 0
     for position in learnt:
         ids = eval_init_ids(cfg, bench, order[position], selection=False)

@@ -524,6 +524,8 @@ class Trainer:
         self.results = state["results"]
         self.results["timings"].setdefault("resumed", 0)
         self.results["timings"]["resumed"] += 1
+        # a run begun before per-episode action draws evaluates with them from here on
+        self.results.setdefault("eval_action_draws", "shared_then_per_episode")
         self.ctx.stage = state["progress"]["stage"]
         self.method.load_state_dict(state["method"], self.ctx)
         set_rng_state(state["rng"])
