@@ -1,11 +1,12 @@
 """Check the pipeline-validation experiment's criteria (issue 6) on a folder of runs.
 
-    python experiments/check_validation.py runs/validation [--out DIR]
+    python experiments/check_validation.py runs/validation [--out DIR] [--seeds 0 1]
 
 Criteria, per suite: freshly learned tasks succeed (mean over methods, seeds and tasks of c_kk
 >= 0.8, also listed per method), Sequential forgets (NBT >= 0.3), ER and SPREAD forget less than
 Sequential. SPREAD against ER and M2Distill is reported as measured, not judged. Writes
-validation.md into DIR (default: RUNS/report) and exits 1 when a criterion fails.
+validation.md into DIR (default: RUNS/report) and exits 1 when a criterion fails. ``--seeds``
+checks only those seeds' runs (e.g. each seed alone).
 
 Beside each method's mean c_kk stands its mean selection score: the best point of each task's
 curve, the score that picked the checkpoint c_kk re-evaluates. The best of several noisy
@@ -63,10 +64,13 @@ def per_run_lines(variants) -> list[str]:
     return lines
 
 
-def check(out: Path) -> tuple[list[str], bool]:
-    loaded = load_runs([out])
-    lines, ok = ["# Pipeline validation", ""], True
-    for group in group_runs(loaded.runs):
+def check(out: Path, seeds: list[int] | None = None) -> tuple[list[str], bool]:
+    runs = [run for run in load_runs([out]).runs if seeds is None or run.seed in seeds]
+    if not runs:
+        return [f"no runs{'' if seeds is None else f' of seeds {seeds}'} in {out}"], False
+    title = "# Pipeline validation" + ("" if seeds is None else f" (seeds {', '.join(map(str, seeds))})")
+    lines, ok = [title, ""], True
+    for group in group_runs(runs):
         lines += [f"## {group.key.label}", ""]
         for benchmark in group.benchmarks:
             variants = [v for v in group.main_variants() if v.benchmark == benchmark and v.runs]
@@ -132,10 +136,11 @@ def main(argv: list[str]) -> int:
     )
     parser.add_argument("runs", type=Path, help="a folder of runs (a sweep's --out, or an archive of them)")
     parser.add_argument("--out", type=Path, help="where validation.md goes (default: RUNS/report)")
+    parser.add_argument("--seeds", type=int, nargs="+", help="check only the runs of these seeds")
     args = parser.parse_args(argv)
     if not args.runs.is_dir():
         parser.error(f"{args.runs} is not a folder")
-    lines, ok = check(args.runs)
+    lines, ok = check(args.runs, args.seeds)
     text = "\n".join(lines) + "\n"
     print(text)
     out = args.out or args.runs / "report"

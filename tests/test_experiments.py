@@ -88,6 +88,9 @@ def test_check_validation_lists_each_run_under_its_suite(grid, tmp_path):
         timeout=120,
     )
     assert missing.returncode == 2 and "is not a folder" in missing.stderr
+    # --seeds keeps only those seeds' runs: the smoke grid has seed 0 alone
+    assert script.check(grid, [0])[0][0] == "# Pipeline validation (seeds 0)"
+    assert script.check(grid, [5]) == ([f"no runs of seeds [5] in {grid}"], False)
 
 
 def probe(run_dir, *flags):
