@@ -31,16 +31,24 @@ MIN_FRESH_SUCCESS = 0.8
 MIN_SEQUENTIAL_NBT = 0.3
 
 
+def diagonal(run) -> list[float]:
+    """c_kk: each task's success right after it was learnt."""
+    return [run.success_matrix[k][k] for k in range(run.n_tasks)]
+
+
+def selection_scores(run) -> list[float]:
+    """Each task's best curve point (ties keep the earliest: the same value)."""
+    return [max(curve) for curve in run.curves]
+
+
 def fresh_success(variant) -> float:
     """Mean of the success-matrix diagonal c_kk over the variant's seeds."""
-    return float(
-        np.mean([np.mean([run.success_matrix[k][k] for k in range(run.n_tasks)]) for run in variant.runs])
-    )
+    return float(np.mean([np.mean(diagonal(run)) for run in variant.runs]))
 
 
 def selection_score(variant) -> float:
-    """Mean over seeds and tasks of the best curve point (ties keep the earliest: the same value)."""
-    return float(np.mean([np.mean([max(curve) for curve in run.curves]) for run in variant.runs]))
+    """Mean over seeds and tasks of the best curve point."""
+    return float(np.mean([np.mean(selection_scores(run)) for run in variant.runs]))
 
 
 def _rates(values) -> str:
@@ -55,11 +63,11 @@ def per_run_lines(variants) -> list[str]:
     ]
     for variant in variants:
         for run in sorted(variant.runs, key=lambda r: r.seed):
-            diagonal = [run.success_matrix[k][k] for k in range(run.n_tasks)]
+            fresh = diagonal(run)
             metrics = " | ".join(f"{run.metrics[m] + 0.0:.2f}" for m in ("fwt", "nbt", "auc"))
             lines.append(
-                f"| {variant.label} | {run.seed} | {_rates(diagonal)} | {_rates(max(c) for c in run.curves)} "
-                f"| {_rates(run.success_matrix[-1])} | {np.mean(diagonal):.2f} | {metrics} |"
+                f"| {variant.label} | {run.seed} | {_rates(fresh)} | {_rates(selection_scores(run))} "
+                f"| {_rates(run.success_matrix[-1])} | {np.mean(fresh):.2f} | {metrics} |"
             )
     return lines
 

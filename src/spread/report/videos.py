@@ -14,8 +14,12 @@ from pathlib import Path
 from spread.report.aggregate import Variant
 
 
+def _stage(policy_dir: Path) -> int:
+    return int(policy_dir.name.split("_")[-1])  # policies/stage_<k>
+
+
 def _final_policy_dir(run_dir: Path) -> Path | None:
-    stages = sorted((run_dir / "policies").glob("stage_*"), key=lambda p: int(p.name.split("_")[-1]))
+    stages = sorted((run_dir / "policies").glob("stage_*"), key=_stage)
     return stages[-1] if stages else None
 
 
@@ -46,7 +50,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
             continue
         bench = get_benchmark(run.benchmark)
         policy = load_policy(policy_dir)
-        last_stage = int(policy_dir.name.split("_")[-1])
+        last_stage = _stage(policy_dir)
         embeddings = task_embeddings(cfg, bench, run.task_order)
         folder = out_dir / run.benchmark / _safe(variant.key_label)
         written = 0
