@@ -235,6 +235,27 @@ def test_probe_policy_refuses_a_negative_number_of_draws(grid):
     assert "Traceback" not in result.stderr
 
 
+def test_probe_policy_refuses_bn_draws_for_a_policy_without_batchnorm(grid, monkeypatch, capsys):
+    script = load_script("probe_policy")
+    real_load = script.load_policy
+
+    def load_without_batchnorm(policy_dir):  # no config builds one; strip the layers of a real policy
+        policy = real_load(policy_dir)
+        for module in list(policy.modules()):
+            for name, child in list(module.named_children()):
+                if isinstance(child, torch.nn.BatchNorm2d):
+                    setattr(module, name, torch.nn.Identity())
+        return policy
+
+    monkeypatch.setattr(script, "load_policy", load_without_batchnorm)
+    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    monkeypatch.setattr(sys, "argv", ["probe_policy.py", str(run_dir), "1", "--bn-draws", "2"])
+    with pytest.raises(SystemExit) as exit_info:
+        script.main()
+    assert exit_info.value.code == 2
+    assert "has no BatchNorm layer: nothing to re-draw" in capsys.readouterr().err
+
+
 def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, tmp_path):
     run_dir, _ = copy_run(grid, "er", tmp_path, algo="packnet")
     config = json.loads((run_dir / "config.json").read_text())
