@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.container import BarContainer
 
 from spread.report import ResultsError, build_report, load_runs, read_results
 from spread.report.aggregate import algo_keys_read, forgetting_per_step, group_runs, seen_success_per_step
@@ -358,6 +359,32 @@ def test_drift_of_a_stream_too_short_for_a_radar_is_drawn_as_bars(tmp_path: Path
     assert "drift_bars_tabletop_object.png" in figures and "drift_bars_tabletop_object.pdf" in figures
     assert not any(name.startswith("drift_radar") for name in figures)
     assert any(path.name == "drift_bars_tabletop_object.png" for g in report.groups for path in g.files)
+
+
+def test_drift_bars_show_the_mean_and_standard_error_over_seeds(tmp_path: Path, monkeypatch) -> None:
+    from spread.report import figures
+
+    root = tmp_path / "runs"
+    per_seed = []
+    for seed in range(3):
+        results = synthetic_results("spread", seed)
+        results["drift"] = {m: values[:2] for m, values in results["drift"].items()}
+        per_seed.append(np.array(results["drift"]["language"], dtype=np.float64))
+        write_run(root, results)
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, out_dir, name: drawn.append((name, fig)) or [])
+    (group,) = group_runs(load_runs([root]).runs, default_config=default_config)
+    figures.drift_figure(group, "tabletop_object", group.variants, tmp_path / "figures")
+    ((name, fig),) = drawn
+    assert name == "drift_bars_tabletop_object"
+    panel = next(ax for ax in fig.axes if ax.get_title() == "Language")
+    (bars,) = [c for c in panel.containers if isinstance(c, BarContainer)]
+    stacked = np.vstack(per_seed)  # the float64 reference: mean, std(ddof=1) / sqrt(n)
+    assert [patch.get_height() for patch in bars.patches] == pytest.approx(stacked.mean(axis=0))
+    (error_lines,) = bars.errorbar.lines[2]
+    tops = np.array([segment[1, 1] for segment in error_lines.get_segments()])
+    expected = stacked.std(axis=0, ddof=1) / math.sqrt(len(per_seed))
+    assert tops - stacked.mean(axis=0) == pytest.approx(expected)
 
 
 def test_videos_need_saved_policies_and_say_so(runs_root: Path, tmp_path: Path) -> None:

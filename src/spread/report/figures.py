@@ -173,14 +173,14 @@ def success_matrix_figure(group, benchmark, variants, out_dir):
     return _save(fig, out_dir, f"success_matrix_{benchmark}")
 
 
-def _drift_curves(variants) -> dict[str, list[tuple[Variant, np.ndarray]]]:
-    """modality -> [(variant, drift per incremental step, mean over seeds)], modalities in paper order."""
-    curves: dict[str, list[tuple[Variant, np.ndarray]]] = {}
+def _drift_curves(variants) -> dict[str, list[tuple[Variant, np.ndarray, np.ndarray]]]:
+    """modality -> [(variant, drift per incremental step: mean and s.e. over seeds)], in paper order."""
+    curves: dict[str, list[tuple[Variant, np.ndarray, np.ndarray]]] = {}
     for modality in DRIFT_MODALITIES:
         for variant in variants:
             per_seed = [np.asarray(r.drift[modality], float) for r in variant.runs if r.drift.get(modality)]
             if per_seed and len({len(s) for s in per_seed}) == 1:
-                curves.setdefault(modality, []).append((variant, np.mean(per_seed, axis=0)))
+                curves.setdefault(modality, []).append((variant, *mean_stderr_over_seeds(per_seed)))
     return curves
 
 
@@ -206,7 +206,7 @@ def drift_figure(group, benchmark, variants, out_dir):
     curves = _drift_curves(variants)
     if not curves:
         return []
-    n_steps = max(len(values) for entries in curves.values() for _, values in entries)
+    n_steps = max(len(values) for entries in curves.values() for _, values, _ in entries)
     if n_steps >= 3:  # a radar needs three spokes
         return drift_radar_figure(group, benchmark, curves, out_dir)
     return drift_bars_figure(group, benchmark, curves, out_dir)
@@ -215,17 +215,18 @@ def drift_figure(group, benchmark, variants, out_dir):
 def drift_bars_figure(group, benchmark, curves, out_dir):
     """Per modality, bars per incremental step, one per method: the radar's content for short streams."""
     modalities = list(curves)
-    colors = _colors(sorted({v.label for m in modalities for v, _ in curves[m]}))
+    colors = _colors(sorted({v.label for m in modalities for v, _, _ in curves[m]}))
     cols = min(len(modalities), 3)
     rows = -(-len(modalities) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     for ax, modality in zip(axes.flat, modalities):
         entries = curves[modality]
-        n_steps = max(len(values) for _, values in entries)
+        n_steps = max(len(values) for _, values, _ in entries)
         width = 0.8 / len(entries)
         positions = np.arange(n_steps)
-        for i, (variant, values) in enumerate(entries):
+        for i, (variant, values, errors) in enumerate(entries):
             ax.bar(positions[: len(values)] + (i - (len(entries) - 1) / 2) * width, values, width,
+                   yerr=np.nan_to_num(errors), capsize=2, error_kw={"elinewidth": 0.8},
                    color=colors[variant.label], label=_seeds_text(variant))  # fmt: skip
         ax.set_xticks(positions, [f"{i + 1}→{i + 2}" for i in range(n_steps)], fontsize=8)
         ax.set_xlabel("incremental step (after task i → after task i+1)", fontsize=8)
@@ -233,7 +234,10 @@ def drift_bars_figure(group, benchmark, curves, out_dir):
         ax.tick_params(axis="y", labelsize=7)
         ax.grid(axis="y", alpha=0.3)
         ax.set_title(MODALITY_NAMES.get(modality, modality), fontsize=10)
-    how = "bars: mean feature distance per step (a radar needs three steps; this stream has fewer)"
+    how = (
+        "bars: mean feature distance per step, ± one standard error over seeds "
+        "(a radar needs three steps; this stream has fewer)"
+    )
     return _finish_drift(fig, axes, len(modalities), group, benchmark, how, 0.91, out_dir,
                          f"drift_bars_{benchmark}", top=0.76, hspace=0.6, wspace=0.35)  # fmt: skip
 
@@ -243,13 +247,13 @@ def drift_radar_figure(group, benchmark, curves, out_dir):
     modalities = [m for m in curves if len(curves[m][0][1]) >= 3]
     if not modalities:
         return []
-    colors = _colors(sorted({v.label for m in modalities for v, _ in curves[m]}))
+    colors = _colors(sorted({v.label for m in modalities for v, _, _ in curves[m]}))
     cols = min(len(modalities), 3)
     rows = -(-len(modalities) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.3 * rows), subplot_kw={"projection": "polar"},
                              squeeze=False)  # fmt: skip
     for ax, modality in zip(axes.flat, modalities):
-        for variant, values in curves[modality]:
+        for variant, values, _ in curves[modality]:  # a polygon shows the mean only
             angles = np.linspace(0, 2 * np.pi, len(values), endpoint=False)
             closed = np.append(angles, angles[0])
             ax.plot(closed, np.append(values, values[0]), color=colors[variant.label], label=variant.label)
