@@ -385,6 +385,7 @@ def test_drift_bars_show_the_mean_and_standard_error_over_seeds(tmp_path: Path, 
     tops = np.array([segment[1, 1] for segment in error_lines.get_segments()])
     expected = stacked.std(axis=0, ddof=1) / math.sqrt(len(per_seed))
     assert tops - stacked.mean(axis=0) == pytest.approx(expected)
+    figures.plt.close(fig)  # _save, which closes it, was replaced
 
 
 def test_videos_need_saved_policies_and_say_so(runs_root: Path, tmp_path: Path) -> None:
