@@ -64,7 +64,7 @@ import torch
 from spread.algos import build_method
 from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner, evaluate
-from spread.training.checkpoint import load_policy
+from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
 from spread.training.trainer import (
     Trainer,
     eval_init_ids,
@@ -95,10 +95,9 @@ def main() -> None:
     if not results_path.is_file():
         parser.error(f"{results_path} does not exist: RUN_DIR must be a run folder")
     results = json.loads(results_path.read_text())
-    policy_dir = args.run_dir / "policies" / f"stage_{args.stage}"
+    policy_dir = stage_policy_dir(args.run_dir, args.stage)
     if args.stage < 0 or not policy_dir.is_dir():
-        saved = sorted(d.name for d in (args.run_dir / "policies").glob("stage_*"))
-        listed = ", ".join(saved) or "none"
+        listed = ", ".join(f"stage_{k}" for k in saved_policy_stages(args.run_dir)) or "none"
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
     cfg = load_run_config(args.run_dir)
     if build_method(cfg.algo).adapts_policy_per_task:

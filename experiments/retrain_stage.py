@@ -22,7 +22,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from spread.training.checkpoint import atomic_write_json, load_policy_state
+from spread.training.checkpoint import atomic_write_json, load_policy_state, stage_policy_dir
 from spread.training.config import ConfigError, apply_overrides
 from spread.training.trainer import RunFolderError, Trainer, load_run_config, selection_eval_seed
 
@@ -50,7 +50,7 @@ def main() -> None:
     if args.seed is not None:
         cfg.seed = args.seed
     cfg.log.progress = cfg.log.tensorboard = cfg.log.wandb = False
-    start = args.run_dir / "policies" / f"stage_{args.stage - 1}"
+    start = stage_policy_dir(args.run_dir, args.stage - 1)
     if args.stage > 0 and not start.is_dir():
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage - 1}")
     if (args.out / "scores.json").is_file():

@@ -12,7 +12,14 @@ import pytest
 import torch
 
 from spread.report import read_results
-from spread.training.checkpoint import CheckpointError, CheckpointStore, load_tree, save_tree
+from spread.training.checkpoint import (
+    CheckpointError,
+    CheckpointStore,
+    load_tree,
+    save_tree,
+    saved_policy_stages,
+    stage_policy_dir,
+)
 from spread.training.trainer import rng_state, set_rng_state
 
 torch.set_num_threads(1)
@@ -129,3 +136,12 @@ def test_store_ignores_a_folder_whose_pointer_never_moved(tmp_path):
     (tmp_path / "ckpt" / "latest.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="corrupt checkpoint pointer"):
         store.load_latest()
+
+
+def test_saved_policy_stages_come_in_training_order(tmp_path):
+    assert saved_policy_stages(tmp_path) == []  # no policies/ folder yet
+    for stage in (10, 2, 0):
+        stage_policy_dir(tmp_path, stage).mkdir(parents=True)
+    (tmp_path / "policies" / "stage_notes.txt").write_text("")  # not a stage folder
+    (tmp_path / "policies" / "stage_x").mkdir()
+    assert saved_policy_stages(tmp_path) == [0, 2, 10]  # by number: a name sort puts 10 before 2

@@ -14,15 +14,6 @@ from pathlib import Path
 from spread.report.aggregate import Variant
 
 
-def _stage(policy_dir: Path) -> int:
-    return int(policy_dir.name.split("_")[-1])  # policies/stage_<k>
-
-
-def _final_policy_dir(run_dir: Path) -> Path | None:
-    stages = sorted((run_dir / "policies").glob("stage_*"), key=_stage)
-    return stages[-1] if stages else None
-
-
 def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[str]:
     """Film every task for each variant; return notes (what was written, what was not and why)."""
     import torch
@@ -30,7 +21,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.algos import build_method
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, evaluate, save_video
-    from spread.training.checkpoint import load_policy
+    from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
     from spread.training.trainer import load_run_config, matrix_eval_seed, task_embeddings
 
     notes = []
@@ -38,8 +29,8 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
         if not variant.runs:
             continue
         run = sorted(variant.runs, key=lambda r: r.seed)[0]
-        policy_dir = _final_policy_dir(run.run_dir)
-        if policy_dir is None or not (run.run_dir / "config.json").is_file():
+        stages = saved_policy_stages(run.run_dir)
+        if not stages or not (run.run_dir / "config.json").is_file():
             notes.append(f"videos not available for {variant.label} on {variant.benchmark}: {run.run_dir} "
                          "has no saved final policy (policies/stage_*) or config.json")  # fmt: skip
             continue
@@ -49,8 +40,8 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
             notes.append(f"videos not available for {variant.label}: {why}, which the saved one lacks")
             continue
         bench = get_benchmark(run.benchmark)
-        policy = load_policy(policy_dir)
-        last_stage = _stage(policy_dir)
+        last_stage = stages[-1]
+        policy = load_policy(stage_policy_dir(run.run_dir, last_stage))
         embeddings = task_embeddings(cfg, bench, run.task_order)
         folder = out_dir / run.benchmark / _safe(variant.key_label)
         written = 0

@@ -112,6 +112,18 @@ def load_tree(path: Path) -> Any:
     return _decode(json.loads(metadata[_TREE_KEY]), tensors)
 
 
+def stage_policy_dir(run_dir: Path, stage: int) -> Path:
+    """Where a run keeps the policy it had after ``stage`` (``policies/stage_<k>``)."""
+    return Path(run_dir) / "policies" / f"stage_{stage}"
+
+
+def saved_policy_stages(run_dir: Path) -> list[int]:
+    """The stages a run saved a policy after, in training order (stage_10 after stage_2)."""
+    folders = (Path(run_dir) / "policies").glob("stage_*")
+    suffixes = (folder.name.removeprefix("stage_") for folder in folders if folder.is_dir())
+    return sorted(int(suffix) for suffix in suffixes if suffix.isdigit())
+
+
 def save_policy(folder: Path, policy: torch.nn.Module) -> None:
     """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically."""
     folder = Path(folder)

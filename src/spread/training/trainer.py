@@ -34,7 +34,7 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
-from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy
+from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
 from spread.training.schedule import TaskSchedule
 
@@ -617,7 +617,7 @@ class Trainer:
                 if position <= tau:
                     self.results["success_matrix"][tau][position] = rate
         self._record_drift()
-        save_policy(self.out / "policies" / f"stage_{stage}", self.policy)
+        save_policy(stage_policy_dir(self.out, stage), self.policy)
         self.write_results()
         self._checkpoint({"stage": stage + 1, "epoch": -1, "best_score": -1.0, "best_epoch": 0})
 
