@@ -394,3 +394,17 @@ def test_videos_need_saved_policies_and_say_so(runs_root: Path, tmp_path: Path) 
     )
     assert report.notes and all("videos not available" in note for note in report.notes)
     assert "no saved final policy" in report.index.read_text()
+
+
+def test_no_valid_run_lists_every_file_and_why(tmp_path: Path) -> None:
+    for seed, text in ((0, '{"schema_version": 1, "status": '), (1, "[]")):
+        folder = tmp_path / "tabletop_object" / "er" / "default" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "results.json").write_text(text)
+    with pytest.raises(ResultsError) as info:
+        load_runs([tmp_path])
+    message = str(info.value)
+    assert message.startswith("none of the 2 results files is valid: ")
+    assert f"{tmp_path / 'tabletop_object/er/default/seed0/results.json'}: not valid JSON" in message
+    assert "seed1/results.json: the top level must be a JSON object, not a list" in message
+    assert info.value.path is None

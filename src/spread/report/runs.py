@@ -20,11 +20,15 @@ METRIC_NAMES = ("fwt", "nbt", "auc")
 
 
 class ResultsError(ValueError):
-    """A results.json that cannot be read: names the file and the offending key."""
+    """A results.json that cannot be read: names the file and the offending key.
 
-    def __init__(self, path: Path | str, key: str, problem: str):
-        self.path, self.key, self.problem = Path(path), key, problem
-        super().__init__(f"{path}: key {key!r}: {problem}")
+    Without a path it is about a set of files (each of which the problem names).
+    """
+
+    def __init__(self, path: Path | str | None, key: str | None, problem: str):
+        self.path, self.key, self.problem = (Path(path) if path else None), key, problem
+        where = f"{path}: " if path else ""
+        super().__init__(where + (f"key {key!r}: " if key else "") + problem)
 
 
 @dataclass(frozen=True)
@@ -119,7 +123,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     """Validate a decoded results.json and return it as a :class:`RunResult`."""
     path = Path(path)
     if not isinstance(data, dict):
-        raise ResultsError(path, "<root>", f"expected a JSON object, got {type(data).__name__}")
+        raise ResultsError(path, None, f"the top level must be a JSON object, not a {type(data).__name__}")
     version = _require(data, "schema_version", path, int)
     if version != SCHEMA_VERSION:
         raise ResultsError(path, "schema_version", f"this report reads {SCHEMA_VERSION}, got {version}")
@@ -218,11 +222,11 @@ def read_results(path: Path | str) -> RunResult:
     try:
         text = path.read_text()
     except OSError as err:
-        raise ResultsError(path, "<file>", f"cannot be read ({err.strerror or err})") from err
+        raise ResultsError(path, None, f"cannot be read ({err.strerror or err})") from err
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:
-        raise ResultsError(path, "<file>", f"not valid JSON ({err.msg} at line {err.lineno})") from err
+        raise ResultsError(path, None, f"not valid JSON ({err.msg} at line {err.lineno})") from err
     return parse_results(data, path)
 
 
@@ -260,5 +264,5 @@ def load_runs(paths: list[Path | str], strict: bool = False) -> LoadedRuns:
             skipped.append(err)
     if not runs:
         reasons = "; ".join(str(e) for e in skipped)
-        raise ResultsError(files[0], "<all>", f"none of the {len(files)} results files is valid: {reasons}")
+        raise ResultsError(None, None, f"none of the {len(files)} results files is valid: {reasons}")
     return LoadedRuns(runs=runs, skipped=skipped)
