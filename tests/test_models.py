@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from spread.models import MODALITIES, PolicyBatchError, PolicyConfig, PolicyOutput, ResNetTPolicy
 from spread.models.gmm import GMMHead, sample_gmm
@@ -290,6 +291,27 @@ def test_paper_preset_has_libero_sizes_and_runs():
     assert policy.act(make_batch(config, n=1, length=2)).shape == (1, 7)
 
 
+def test_paper_policy_has_libero_parameter_count_per_module():
+    """LIBERO's BCTransformerPolicy with a 768-d text input (bc_transformer_policy.yaml), counted there."""
+    policy = ResNetTPolicy(PolicyConfig.paper(JOINT, GRIPPER, 768))
+    count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
+    libero = {
+        "agentview encoder": (policy.image_encoders["agentview"], 1_281_952),
+        "eye_in_hand encoder": (policy.image_encoders["eye_in_hand"], 1_281_952),
+        "language encoder": (policy.language_encoder, 49_216),
+        "extra tokens (joint + gripper)": (nn.ModuleList([policy.joint_encoder, policy.gripper_encoder]), 704),
+        "temporal transformer": (policy.layers, 526_848),
+        "GMM head": (policy.head, 2_242_635),
+    }
+    for name, (module, expected) in libero.items():
+        assert count(module) == expected, name
+    assert count(policy) == 5_383_307
+    # the head's trunk is three linear layers (in -> 1024 -> 1024 -> 1024), ReLU after the first two
+    linears = [m for m in policy.head.shared if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(64, 1024), (1024, 1024), (1024, 1024)]
+    assert isinstance(policy.head.shared[-1], nn.Linear)
+
+
 def test_small_preset_keeps_the_structure():
     config = PolicyConfig.small(JOINT, GRIPPER, 384)
     assert config.image_size == 64 and config.embed_dim == 64 and config.seq_len == 10
@@ -318,9 +340,11 @@ def test_gmm_head_matches_float64_reference():
     actions = torch.rand(5, 3) * 2 - 1
     log_prob = head(x).log_prob(actions)
 
-    lin1, lin2 = head.shared[0], head.shared[2]
+    # LIBERO's trunk for num_layers=2: Linear ReLU Linear ReLU Linear (no activation after the last)
+    lin1, lin2, lin3 = head.shared[0], head.shared[2], head.shared[4]
     h = np.maximum(_np(x) @ _np(lin1.weight).T + _np(lin1.bias), 0)
-    h = h @ _np(lin2.weight).T + _np(lin2.bias)  # no activation after the last shared layer (LIBERO)
+    h = np.maximum(h @ _np(lin2.weight).T + _np(lin2.bias), 0)
+    h = h @ _np(lin3.weight).T + _np(lin3.bias)
     means = np.tanh(h @ _np(head.mean_layer.weight).T + _np(head.mean_layer.bias)).reshape(5, 4, 3)
     raw = h @ _np(head.scale_layer.weight).T + _np(head.scale_layer.bias)
     scales = np.log1p(np.exp(raw)).reshape(5, 4, 3) + 1e-4
@@ -368,18 +392,23 @@ def test_sample_gmm_matches_mixture_moments():
     assert sample_gmm(dist).shape == (1, 2)
 
 
-def test_spatial_softmax_matches_float64_reference():
+@pytest.mark.parametrize("height, width", [(4, 4), (4, 5)])
+def test_spatial_softmax_matches_libero_grid(height, width):
+    """LIBERO's grid: meshgrid(linspace(W), linspace(H)) in ij indexing, flattened against (H, W)."""
     torch.manual_seed(2)
-    layer = SpatialSoftmax(in_channels=3, height=4, width=5, num_keypoints=3)  # identity keypoint conv
-    x = torch.randn(2, 3, 4, 5)
+    layer = SpatialSoftmax(in_channels=3, height=height, width=width, num_keypoints=3)  # identity conv
+    x = torch.randn(2, 3, height, width)
     out = _np(layer(x))
-    xs, ys = np.linspace(-1, 1, 5), np.linspace(-1, 1, 4)
+    grid_x, grid_y = np.meshgrid(np.linspace(-1, 1, width), np.linspace(-1, 1, height), indexing="ij")
     for b in range(2):
         for k in range(3):
-            heat = np.exp(_np(x)[b, k])
-            heat /= heat.sum()
-            assert out[b, k] == pytest.approx((heat * xs[None, :]).sum(), abs=1e-6)
-            assert out[b, 3 + k] == pytest.approx((heat * ys[:, None]).sum(), abs=1e-6)
+            heat = np.exp(_np(x)[b, k].astype(np.float64))
+            heat = (heat / heat.sum()).reshape(-1)
+            assert out[b, k] == pytest.approx((heat * grid_x.reshape(-1)).sum(), abs=1e-6)
+            assert out[b, 3 + k] == pytest.approx((heat * grid_y.reshape(-1)).sum(), abs=1e-6)
+            if height == width:  # on a square map LIBERO's "x" is the row coordinate
+                rows = np.linspace(-1, 1, height)[:, None] * np.ones((1, width))
+                assert out[b, k] == pytest.approx((heat * rows.reshape(-1)).sum(), abs=1e-6)
 
 
 def test_film_matches_reference():

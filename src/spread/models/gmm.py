@@ -32,6 +32,15 @@ def mlp(sizes: list[int], activate_last: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def libero_trunk(input_dim: int, hidden_dim: int, num_layers: int) -> nn.Sequential:
+    """LIBERO's ``GMMHead`` trunk: ``num_layers`` Linear + ReLU pairs, then one more Linear (no ReLU).
+
+    ``num_layers=2`` is therefore three linear layers (in -> H, H -> H, H -> H), as
+    ``libero/lifelong/models/policy_head.py`` builds it from ``sizes = [in] + [H] * num_layers``.
+    """
+    return mlp([input_dim] + [hidden_dim] * (num_layers + 1))
+
+
 class GMMHead(nn.Module):
     """``(..., input_dim)`` -> mixture over ``action_dim`` actions with batch shape ``...``."""
 
@@ -48,8 +57,7 @@ class GMMHead(nn.Module):
         self.num_modes = num_modes
         self.action_dim = action_dim
         self.min_std = min_std
-        # LIBERO's shared trunk ends on a Linear with no activation before the three output layers.
-        self.shared = mlp([input_dim] + [hidden_dim] * num_layers) if num_layers > 0 else nn.Identity()
+        self.shared = libero_trunk(input_dim, hidden_dim, num_layers) if num_layers > 0 else nn.Identity()
         features = hidden_dim if num_layers > 0 else input_dim
         self.mean_layer = nn.Linear(features, num_modes * action_dim)
         self.scale_layer = nn.Linear(features, num_modes * action_dim)

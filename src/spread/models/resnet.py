@@ -56,7 +56,10 @@ class SpatialSoftmax(nn.Module):
     """Expected 2-D image coordinates of ``num_keypoints`` soft-argmax heat maps (Levine et al. 2016).
 
     A 1x1 conv first maps the channels to the keypoint maps (skipped when they already match, as in
-    LIBERO). Output: ``(B, 2 * num_keypoints)`` laid out ``[x_1..x_K, y_1..y_K]`` in [-1, 1].
+    LIBERO). Output: ``(B, 2 * num_keypoints)`` laid out ``[x_1..x_K, y_1..y_K]`` in [-1, 1], with
+    LIBERO's grid: ``meshgrid(linspace(W), linspace(H))`` in ``ij`` indexing, flattened against the
+    row-major ``(H, W)`` map, so on a square map "x" is the ROW coordinate and "y" the column.
+    Following that convention lets LIBERO's weights load unchanged (``models.libero_compat``).
     """
 
     def __init__(self, in_channels: int, height: int, width: int, num_keypoints: int):
@@ -65,10 +68,11 @@ class SpatialSoftmax(nn.Module):
             nn.Identity() if num_keypoints == in_channels else nn.Conv2d(in_channels, num_keypoints, 1)
         )
         self.num_keypoints = num_keypoints
-        # Coordinate of every pixel, flattened row-major like the feature map.
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
-        self.register_buffer("pos_x", xs.reshape(1, 1, height * width), persistent=False)
-        self.register_buffer("pos_y", ys.reshape(1, 1, height * width), persistent=False)
+        pos_x, pos_y = torch.meshgrid(
+            torch.linspace(-1, 1, width), torch.linspace(-1, 1, height), indexing="ij"
+        )
+        self.register_buffer("pos_x", pos_x.reshape(1, 1, height * width), persistent=False)
+        self.register_buffer("pos_y", pos_y.reshape(1, 1, height * width), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         maps = self.keypoint_conv(x).flatten(2)  # (B, K, H*W)
