@@ -1,6 +1,12 @@
 """The ResNet-T GMM policy (LIBERO's ``bc_transformer_policy``) and frozen sentence encoders."""
 
 from spread.models.gmm import GMMHead, sample_gmm
+from spread.models.libero_compat import (
+    libero_key_map,
+    load_libero_state_dict,
+    policy_config_from_libero,
+    seeded_state_dict,
+)
 from spread.models.policy import (
     MODALITIES,
     PolicyBatchError,
@@ -22,5 +28,9 @@ __all__ = [
     "TextEncoder",
     "TextEncoderUnavailable",
     "get_text_encoder",
+    "libero_key_map",
+    "load_libero_state_dict",
+    "policy_config_from_libero",
     "sample_gmm",
+    "seeded_state_dict",
 ]
