@@ -4,8 +4,14 @@ Builds an in-memory SequenceDataset of synthetic LIBERO-shaped demos (uint8 imag
 actions), a replay memory over an old task, and times, per training step:
 
   data     gather the current batch + the replay batch by index, move it to the device, to float
-  augment  LIBERO's colour jitter + random translation, batched on the device
+  augment  LIBERO's colour jitter (``--color-jitter``, default "sample") + random translation,
+           batched on the device
   compute  forward, loss, backward, optimizer step of the ResNet-T policy
+
+then, on the same batches, the augmentation cost per batch of the two colour jitters, "sample"
+(LIBERO ResNet-T's per-sample BatchWiseImgColorJitterAug) against "batch" (one draw per batch), and
+"off" (translation only, so the jitter's own cost is the difference), the calls rotating which goes
+first, and the ratio sample / batch.
 
     python benchmarks/bench_data.py --policy small --image-size 64 --steps 20
     python benchmarks/bench_data.py --policy paper --image-size 128 --device cuda
@@ -19,7 +25,7 @@ import time
 import numpy as np
 import torch
 
-from spread.data.augment import Augmenter
+from spread.data.augment import COLOR_JITTER_MODES, Augmenter
 from spread.data.dataset import SequenceDataset, to_policy_batch
 from spread.data.replay import ReplayMemory
 from spread.models import PolicyConfig, ResNetTPolicy
@@ -55,6 +61,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--color-jitter", choices=COLOR_JITTER_MODES, default="sample")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -68,7 +75,7 @@ def main() -> None:
     build = PolicyConfig.paper if args.policy == "paper" else PolicyConfig.small
     policy = ResNetTPolicy(build(7, 2, 384, image_size=args.image_size)).to(device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4, weight_decay=1e-4)
-    augmenter = Augmenter(seed=0)
+    augmenter = Augmenter(seed=0, color_jitter=args.color_jitter)
     generator = torch.Generator().manual_seed(0)
     totals = {"data": 0.0, "augment": 0.0, "compute": 0.0}
     autocast = (
@@ -106,6 +113,32 @@ def main() -> None:
     for name, value in totals.items():
         print(f"  {name:8s} {1000 * value / args.steps:8.2f} ms/step  {100 * value / total:5.1f} %")
     print(f"  step     {1000 * step_s:8.2f} ms   data-wait share {100 * totals['data'] / total:.2f} %")
+    compare_jitter(args, current, memory, device, generator)
+
+
+def compare_jitter(args, current, memory, device, generator) -> None:
+    """Augmentation time per batch (jitter + translation) of "sample" vs "batch" on the same batches."""
+    augmenters = {mode: Augmenter(seed=0, color_jitter=mode) for mode in ("sample", "batch", "off")}
+    totals = dict.fromkeys(augmenters, 0.0)
+    for step in range(args.steps + 1):  # one warm-up batch
+        windows = torch.randint(len(current), (args.batch,), generator=generator)
+        batch = to_policy_batch(memory.mix(current.gather(windows)), device)
+        modes = list(augmenters)[step % 3 :] + list(augmenters)[: step % 3]
+        for mode in modes:
+            sync(device)
+            start = time.perf_counter()
+            augmenters[mode](batch)
+            sync(device)
+            if step >= 1:
+                totals[mode] += time.perf_counter() - start
+    shape = tuple(batch["agentview_rgb"].shape)
+    print(f"augmentation per batch ({shape[0]} samples x 2 cameras x {shape[1]} steps x {shape[2:]})")
+    for mode, value in totals.items():
+        alone = 1000 * (value - totals["off"]) / args.steps
+        jitter = "" if mode == "off" else f"   jitter alone {alone:8.2f} ms"
+        print(f"  {mode:8s} {1000 * value / args.steps:8.2f} ms/batch{jitter}")
+    ratio = (totals["sample"] - totals["off"]) / (totals["batch"] - totals["off"])
+    print(f"  sample / batch  {totals['sample'] / totals['batch']:.2f} (jitter alone {ratio:.2f})")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,16 @@ run's seeds, so a rerun repeats them. Nothing is written to RUN_DIR; the batches
 run's demonstrations (``data.demo_dir``), recorded there first if they are missing, as training
 would. docs/training.md ("How quick was sized", item 13) has what it measured on grid 6.
 
+``--teacher-floor N``: the distillation terms at identical weights. SPREAD's frozen teacher (the
+policy after STAGE) runs in eval mode while the student trains in train mode, so even before the
+student moves, BatchNorm (running against batch statistics) and dropout make their features, and
+the feature terms, differ: a floor the BC gradient must fight from the first step. Over N
+augmented batches of stage STAGE + 1 (its task's windows plus the replayed windows of every task
+up to STAGE, as training mixes them), prints each weighted feature term (the run's weights, rank
+and kind) with the teacher in each ``algo.teacher_mode``, under both ``algo.feature_reduction``s,
+beside the BC loss of the train-mode student. docs/training.md ("Distillation scale") has what it
+measured.
+
 ``--instruction-sensitivity``: how much the policy's tokens depend on the instruction, without a
 rollout. Over one un-augmented pass of each learnt task's demonstrations, the instruction is
 replaced by each other task's of the run's stream, and the relative change of every token that can
@@ -52,6 +62,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import json
 import math
 import sys
@@ -89,6 +100,9 @@ def main() -> None:
     )
     mode.add_argument(
         "--instruction-sensitivity", action="store_true", help="token change when the instruction is swapped"
+    )
+    mode.add_argument(
+        "--teacher-floor", type=int, default=0, metavar="N", help="distillation terms at identical weights"
     )
     args = parser.parse_args()
     results_path = args.run_dir / "results.json"
@@ -135,6 +149,14 @@ def main() -> None:
         if len({k for stage in results["stages"] for k in stage}) < 2:
             parser.error(f"{args.run_dir}'s stream has one task: there is no other instruction to swap in")
         return instruction_sensitivity(args.stage, results, cfg, policy, embeddings, learnt)
+    if args.teacher_floor < 0:
+        parser.error(f"--teacher-floor must be >= 0; got {args.teacher_floor}")
+    if args.teacher_floor:
+        if args.stage + 1 >= len(results["stages"]):
+            parser.error(
+                f"--teacher-floor takes its batches from stage {args.stage + 1}, which the run lacks"
+            )
+        return teacher_floor(args.stage, args.teacher_floor, results, cfg, policy)
     if args.bn_draws:
         norms = [m for m in policy.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
         if not norms:
@@ -240,6 +262,62 @@ def data_pipeline(cfg):
         trainer = Trainer(cfg, Path(scratch) / "run")
         trainer._build()
         yield trainer
+
+
+@torch.no_grad()
+def teacher_floor(stage: int, n_batches: int, results: dict, cfg, policy) -> None:
+    """The weighted feature terms between the frozen teacher and a train-mode copy of its weights."""
+    from spread.algos.parts import TEACHER_MODES, FeatureDistillation, Replay, Teacher
+    from spread.data.dataset import to_policy_batch
+
+    if stage + 1 >= len(results["stages"]):
+        raise SystemExit(f"--teacher-floor needs a stage after {stage} to take its batches from")
+    a = cfg.algo
+    weights = {
+        "distill/image": a.lambda_image,
+        "distill/text": a.lambda_text,
+        "distill/extra": a.lambda_extra,
+    }
+    print(
+        f"{results['algo']} on {results['benchmark']}, teacher = policy after stage {stage}, "
+        f"{n_batches} augmented batches of stage {stage + 1} + replay; kind {a.distill_kind}, rank {a.rank}, "
+        f"weights {weights}"
+    )
+    with data_pipeline(cfg) as trainer:
+        ctx, replay = trainer.ctx, Replay(a.n_memories, a.memory_selection, a.replay_batch_size)
+        ctx.policy = policy
+        for past in range(stage + 1):  # remember every finished stage, as the run did
+            ctx.stage = past
+            replay.end_task(ctx)
+        ctx.stage = stage + 1
+        dataset = trainer.stage_dataset(stage + 1)
+        trainer.stream.n_windows = len(dataset)
+        teachers = {mode: Teacher(mode) for mode in TEACHER_MODES}
+        for teacher in teachers.values():
+            teacher.end_task(ctx)
+        student = copy.deepcopy(policy).train()
+        sums: dict[tuple[str, str, str], float] = {}
+        bc, count = 0.0, 0
+        for windows in trainer.stream.epoch(n_batches):
+            batch = trainer.augmenter(
+                to_policy_batch(replay.extend_batch(dataset.gather(windows), ctx), "cpu")
+            )
+            output = student(batch)
+            bc += float(-output.dist.log_prob(batch["actions"]).mean())
+            for mode, teacher in teachers.items():
+                for reduction in ("sum", "mean"):
+                    part = FeatureDistillation(teacher, a.distill_kind, a.rank, weights, reduction)
+                    for name, value in part.loss_terms(batch, output, ctx).items():
+                        key = (mode, reduction, name)
+                        sums[key] = sums.get(key, 0.0) + float(value)
+            ctx.step += 1
+            count += 1
+    print(f"BC loss of the train-mode student: {bc / count:.4g}")
+    print("teacher_mode | feature_reduction | " + " | ".join(weights))
+    for mode in TEACHER_MODES:
+        for reduction in ("sum", "mean"):
+            row = " | ".join(f"{sums.get((mode, reduction, n), 0.0) / count:.4g}" for n in weights)
+            print(f"{mode} | {reduction} | {row}", flush=True)
 
 
 # the tokens an instruction can reach: FiLM conditions both cameras, the language token is its own

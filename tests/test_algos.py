@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from spread.algos import TrainContext, build_method, method_names
-from spread.algos.parts import FeatureDistillation, Teacher
+from spread.algos.parts import TEACHER_MODES, FeatureDistillation, PolicyDistillation, Teacher
 from spread.data.dataset import SequenceDataset, to_policy_batch
 from spread.losses import feature_l2_distillation, latents_to_matrix, subspace_distillation
 from spread.models import ResNetTPolicy
@@ -232,7 +232,8 @@ def test_packnet_prunes_and_keeps_old_weights_fixed():
     ctx.stage = 1
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-2, weight_decay=0.1)
     method.start_task(ctx)
-    policy.train()  # as the loop does at every epoch
+    policy.train()  # as the loop does at every epoch, then it tells the parts
+    method.after_train_mode(ctx)
     train_steps(policy, method, ctx, optimizer, n_steps=3)
     changed = False
     for name, mask in part.masks.items():
@@ -304,3 +305,80 @@ def test_only_packnet_adapts_the_policy_per_task_at_evaluation():
     """Tools that evaluate a saved policy (report videos, probe_policy) refuse such a method."""
     adapting = {name for name in method_names() if build_method(AlgoConfig(name=name)).adapts_policy_per_task}
     assert adapting == {"packnet"}
+
+
+def test_feature_reduction_mean_divides_eq2_by_every_element():
+    _, policy, _, ctx = make_setup("spread")
+    batch = batches_of(ctx, n=1, size=4)[0]
+    teacher = Teacher()
+    teacher.end_task(ctx)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    output = policy(batch)
+    n, length, dim = output.latents["agentview"].shape
+    weights = {"distill/image": 2.0, "distill/extra": 3.0}
+    for kind in ("subspace", "l2"):
+        summed = FeatureDistillation(teacher, kind, 4, weights, "sum").loss_terms(batch, output, ctx)
+        mean = FeatureDistillation(teacher, kind, 4, weights, "mean").loss_terms(batch, output, ctx)
+        for name in weights:
+            torch.testing.assert_close(mean[name], summed[name] / (dim * n * length))
+    with pytest.raises(ValueError, match="reduction"):
+        FeatureDistillation(teacher, "subspace", 4, weights, "avg")
+
+
+def test_policy_reduction_sum_adds_the_per_state_kl_over_the_batch():
+    _, policy, _, ctx = make_setup("spread")
+    batch = batches_of(ctx, n=1, size=4)[0]
+    teacher = Teacher()
+    teacher.end_task(ctx)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    output = policy(batch)
+    states = output.dist.batch_shape.numel()
+    values = {}
+    for reduction in ("mean", "sum"):
+        torch.manual_seed(3)  # the same teacher samples for both
+        part = PolicyDistillation(teacher, 1.0, 6, 0.5, reduction)
+        values[reduction] = part.loss_terms(batch, output, ctx)["distill/policy"]
+    torch.testing.assert_close(values["sum"], values["mean"] * states)
+
+
+def test_teacher_train_stats_sees_the_features_a_train_mode_student_sees():
+    """The floor: an eval-mode teacher differs from a train-mode twin of its weights; train_stats does not."""
+    _, policy, _, ctx = make_setup("spread")
+    policy.train()
+    for _ in range(3):  # move BatchNorm's running statistics away from their initial values
+        policy(batches_of(ctx, n=1, size=4)[0])
+    batch = batches_of(ctx, n=1, size=4)[0]
+    teachers = {mode: Teacher(mode) for mode in TEACHER_MODES}
+    for teacher in teachers.values():
+        teacher.end_task(ctx)
+    running = {k: v.clone() for k, v in teachers["train_stats"].model.state_dict().items() if "running" in k}
+    policy.eval()  # no dropout on the reference either: the comparison is about BatchNorm alone
+    for module in policy.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.train()
+    with torch.no_grad():
+        student = policy(batch).latents["agentview"]
+        by_mode = {mode: t.output(batch, ctx).latents["agentview"] for mode, t in teachers.items()}
+    torch.testing.assert_close(by_mode["train_stats"], student)
+    assert (by_mode["eval"] - student).abs().max() > 1e-3
+    for key, value in teachers["train_stats"].model.state_dict().items():
+        if "running" in key:
+            assert torch.equal(value, running[key]), f"the teacher's {key} moved"
+    assert not teachers["train_stats"].model.layers[0].training  # dropout off
+    with pytest.raises(ValueError, match="teacher mode"):
+        Teacher("train")
+
+
+def test_distillation_settings_reach_the_parts():
+    cfg = apply_overrides(
+        make_preset("smoke", "tabletop_object", "spread"),
+        ["algo.feature_reduction=mean", "algo.policy_reduction=sum", "algo.teacher_mode=train_stats"],
+    )
+    parts = {type(p).__name__: p for p in build_method(cfg.algo).parts}
+    assert parts["FeatureDistillation"].reduction == "mean"
+    assert parts["PolicyDistillation"].reduction == "sum"
+    assert parts["Teacher"].mode == "train_stats"

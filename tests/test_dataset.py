@@ -6,7 +6,20 @@ import numpy as np
 import pytest
 import torch
 
-from spread.data.augment import Augmenter, adjust_hue, color_jitter, random_translate
+from spread.data import augment
+from spread.data.augment import (
+    ADJUSTMENTS,
+    Augmenter,
+    JitterDraw,
+    adjust_brightness,
+    adjust_contrast,
+    adjust_hue,
+    apply_jitter,
+    color_jitter,
+    color_jitter_per_sample,
+    draw_jitter,
+    random_translate,
+)
 from spread.data.dataset import (
     DatasetError,
     SequenceDataset,
@@ -15,6 +28,7 @@ from spread.data.dataset import (
     window_frame_index,
 )
 from spread.data.replay import ReplayMemory, select_windows
+from spread.training.config import ConfigError, resolve_config
 
 torch.set_num_threads(1)
 
@@ -118,14 +132,21 @@ def test_replay_selection_modes_and_sampling():
         restored.load_state_dict(state, [ds_a])
 
 
-def test_random_translate_is_a_per_sample_shift_with_replicated_border():
-    x = torch.arange(2 * 1 * 6 * 6, dtype=torch.float32).reshape(2, 1, 6, 6)
-    out = random_translate(x, 4, torch.Generator().manual_seed(0))
+def test_random_translate_draws_libero_offsets_per_sample_with_replicated_border():
+    """robomimic's CropRandomizer as LIBERO pads it: translation 4 -> pad 2, offsets 0..3 (shift -2..+1)."""
+    n, size, pad = 300, 6, 2
+    x = torch.arange(n * size * size, dtype=torch.float32).reshape(n, 1, size, size)
+    out = random_translate(x, 2 * pad, torch.Generator().manual_seed(0))
     assert out.shape == x.shape
-    padded = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate")
-    for i in range(2):  # each sample is some crop of its own padded image
-        crops = [padded[i, :, r : r + 6, c : c + 6] for r in range(5) for c in range(5)]
-        assert any(torch.equal(out[i], crop) for crop in crops)
+    padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
+    offsets = []
+    for i in range(n):  # each sample is exactly one crop of its own padded image
+        found = [(r, c) for r in range(2 * pad + 1) for c in range(2 * pad + 1)
+                 if torch.equal(out[i], padded[i, :, r : r + size, c : c + size])]  # fmt: skip
+        assert len(found) == 1, i
+        offsets.append(found[0])
+    assert {r for r, _ in offsets} == {c for _, c in offsets} == set(range(2 * pad))
+    assert len(set(offsets)) == (2 * pad) ** 2  # rows and columns drawn independently, per sample
 
 
 def test_hue_shift_matches_colorsys_in_float64():
@@ -154,3 +175,112 @@ def test_color_jitter_and_augmenter_keep_range_and_are_seeded():
     again.load_state_dict(state)
     assert torch.equal(again(batch)["eye_in_hand_rgb"], out["eye_in_hand_rgb"])
     assert torch.equal(Augmenter(0, enabled=False)(batch)["agentview_rgb"], batch["agentview_rgb"])
+
+
+def _scalar_jitter(image: torch.Tensor, draw: JitterDraw, i: int) -> torch.Tensor:
+    """Sample ``i`` of a draw, adjusted alone with float factors in its order (the reference)."""
+    if not draw.apply[i]:
+        return image
+    for op in draw.order[i].tolist():
+        image = ADJUSTMENTS[op](image, draw.factors[op, i].item())
+    return image
+
+
+def test_per_sample_jitter_is_one_draw_per_sample_shared_by_cameras_and_steps():
+    image = torch.rand(3, 8, 8, generator=torch.Generator().manual_seed(0))
+    frames = image.expand(16, 2, 3, 8, 8).clone()  # 16 samples, 2 identical steps per camera
+    batch = {"agentview_rgb": frames, "eye_in_hand_rgb": frames.clone()}
+    out = Augmenter(seed=3, translation=0)(batch)  # default "sample", no translation
+    agent, eye = out["agentview_rgb"], out["eye_in_hand_rgb"]
+    assert torch.equal(agent, eye)  # both cameras of a sample: the same jitter
+    assert torch.equal(agent[:, 0], agent[:, 1])  # and every time step
+    jittered = [i for i in range(16) if not torch.equal(agent[i, 0], image)]
+    assert len(jittered) >= 10
+    for a in jittered:  # two samples of one batch: different jitter
+        for b in jittered:
+            assert a == b or not torch.allclose(agent[a, 0], agent[b, 0], atol=1e-3)
+
+
+def test_per_sample_jitter_is_skipped_with_probability_epsilon():
+    draw = draw_jitter(200_000, torch.Generator().manual_seed(0))
+    assert abs(draw.apply.float().mean().item() - 0.9) < 0.003
+    assert draw.factors[:3].min() >= 0.7 and draw.factors[:3].max() <= 1.3
+    assert draw.factors[3].min() >= -0.3 and draw.factors[3].max() <= 0.3
+    assert abs(draw.factors[:3].mean().item() - 1.0) < 0.003 and abs(draw.factors[3].mean().item()) < 0.003
+    x = torch.rand(64, 2, 3, 4, 4, generator=torch.Generator().manual_seed(1))
+    draw = draw_jitter(64, torch.Generator().manual_seed(2))
+    out = apply_jitter(x, draw)
+    for i in range(64):  # skipped samples are left bit-identical, the others changed
+        assert torch.equal(out[i], x[i]) != bool(draw.apply[i])
+
+
+def test_per_sample_op_order_varies_between_samples_and_matters():
+    order = draw_jitter(2000, torch.Generator().manual_seed(0)).order
+    assert torch.equal(order.sort(dim=1).values, torch.arange(4).expand(2000, 4))  # permutations
+    assert len({tuple(row) for row in order.tolist()}) == 24
+    counts = torch.stack([(order[:, 0] == op).sum() for op in range(4)]).float()
+    assert counts.min() > 400  # each op first in ~1/4 of the samples
+    x = torch.rand(2, 3, 3, 8, 8, generator=torch.Generator().manual_seed(1))
+    x[1] = x[0]
+    factors = torch.tensor([[1.3, 1.3], [0.7, 0.7], [1.0, 1.0], [0.0, 0.0]])
+    order = torch.tensor([[0, 1, 2, 3], [1, 0, 2, 3]])  # brightness then contrast, and the reverse
+    out = apply_jitter(x, JitterDraw(torch.tensor([True, True]), factors, order))
+    assert not torch.allclose(out[0], out[1], atol=1e-3)
+    draw = JitterDraw(torch.tensor([True, True]), factors, order)
+    for i in range(2):
+        torch.testing.assert_close(out[i], _scalar_jitter(x[i], draw, i), atol=1e-6, rtol=0)
+    first = adjust_contrast(adjust_brightness(x[0], 1.3), 0.7)  # brightness then contrast
+    assert not torch.allclose(first, adjust_brightness(adjust_contrast(x[0], 0.7), 1.3), atol=1e-3)
+
+
+def test_per_sample_jitter_equals_the_scalar_adjustments_of_each_sample_alone(monkeypatch):
+    x = torch.rand(40, 4, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    generator = torch.Generator().manual_seed(1)
+    state = generator.get_state()
+    draw = draw_jitter(40, generator)
+    generator.set_state(state)
+    out = color_jitter_per_sample(x, generator)  # the same draw, from the same generator state
+    assert not draw.apply.all() and draw.apply.any()
+    for i in range(40):
+        torch.testing.assert_close(out[i], _scalar_jitter(x[i], draw, i), atol=1e-6, rtol=0)
+    assert out.min() >= 0 and out.max() <= 1
+    for piece_bytes in (1, 3 * x[0].numel() * 4):  # CPU pieces of 1 and 3 samples: the same result
+        monkeypatch.setattr(augment, "CPU_PIECE_BYTES", piece_bytes)
+        assert torch.equal(apply_jitter(x, draw), out)
+
+
+def test_batch_jitter_is_one_draw_for_the_whole_batch_as_before():
+    """ "batch" is the previous behaviour: ``color_jitter`` (one draw, epsilon 0.05), then the crop."""
+    generator = torch.Generator().manual_seed(123)
+    batch = {
+        key: torch.rand(3, 2, 3, 16, 16, generator=generator) for key in ("agentview_rgb", "eye_in_hand_rgb")
+    }
+    augmenter = Augmenter(seed=7, translation=8, color_jitter="batch")
+    reference = torch.Generator().manual_seed(7)
+    for _ in range(4):
+        out = augmenter(batch)
+        stacked = torch.cat([batch["agentview_rgb"], batch["eye_in_hand_rgb"]], dim=1)
+        stacked = color_jitter(stacked, reference)
+        flat = random_translate(stacked.reshape(3, -1, 16, 16), 8, reference).reshape(stacked.shape)
+        torch.testing.assert_close(out["agentview_rgb"], flat[:, :2], rtol=0, atol=0)
+        torch.testing.assert_close(out["eye_in_hand_rgb"], flat[:, 2:], rtol=0, atol=0)
+    sample = Augmenter(seed=7, translation=8)(batch)  # the default is the per-sample jitter
+    assert not torch.equal(
+        sample["agentview_rgb"],
+        Augmenter(seed=7, translation=8, color_jitter="batch")(batch)["agentview_rgb"],
+    )
+    off = Augmenter(seed=7, translation=0, color_jitter="off")(batch)
+    assert torch.equal(off["agentview_rgb"], batch["agentview_rgb"])
+
+
+def test_color_jitter_config_key_is_checked():
+    assert resolve_config("tabletop_object", "spread").train.color_jitter == "sample"
+    for mode in ("sample", "batch", "off"):
+        cfg = resolve_config("tabletop_object", "spread", overrides=[f"train.color_jitter={mode}"])
+        assert cfg.train.color_jitter == mode
+    with pytest.raises(
+        ConfigError, match="train.color_jitter='bogus' is not valid; choose from sample, batch, off"
+    ):
+        resolve_config("tabletop_object", "spread", overrides=["train.color_jitter=bogus"])
+    with pytest.raises(ValueError, match="color_jitter='bogus'"):
+        Augmenter(0, color_jitter="bogus")

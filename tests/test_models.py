@@ -299,7 +299,10 @@ def test_paper_policy_has_libero_parameter_count_per_module():
         "agentview encoder": (policy.image_encoders["agentview"], 1_281_952),
         "eye_in_hand encoder": (policy.image_encoders["eye_in_hand"], 1_281_952),
         "language encoder": (policy.language_encoder, 49_216),
-        "extra tokens (joint + gripper)": (nn.ModuleList([policy.joint_encoder, policy.gripper_encoder]), 704),
+        "extra tokens (joint + gripper)": (
+            nn.ModuleList([policy.joint_encoder, policy.gripper_encoder]),
+            704,
+        ),
         "temporal transformer": (policy.layers, 526_848),
         "GMM head": (policy.head, 2_242_635),
     }
@@ -310,6 +313,17 @@ def test_paper_policy_has_libero_parameter_count_per_module():
     linears = [m for m in policy.head.shared if isinstance(m, nn.Linear)]
     assert [(m.in_features, m.out_features) for m in linears] == [(64, 1024), (1024, 1024), (1024, 1024)]
     assert isinstance(policy.head.shared[-1], nn.Linear)
+
+
+def test_only_the_resnet_layers_take_torchvision_init():
+    """LIBERO's keypoint conv, FiLM and projection layers are built outside torchvision: default init."""
+    torch.manual_seed(0)
+    encoder = ResNetTPolicy(PolicyConfig.paper(JOINT, GRIPPER, 768)).image_encoders["agentview"]
+    for layer in (encoder.spatial_softmax.keypoint_conv, encoder.films[0].proj, encoder.projection):
+        fan_in = layer.weight[0].numel()
+        assert layer.weight.abs().max() <= 1 / math.sqrt(fan_in)  # kaiming_uniform(a=sqrt(5)) bound
+    stem_conv = encoder.stem[0]  # kaiming_normal(fan_out): std sqrt(2 / (64 * 7 * 7))
+    assert stem_conv.weight.std().item() == pytest.approx(math.sqrt(2 / (64 * 49)), rel=0.05)
 
 
 def test_small_preset_keeps_the_structure():

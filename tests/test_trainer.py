@@ -243,3 +243,107 @@ def test_a_run_resumed_from_before_per_episode_draws_says_so(tmp_path, demo_dir)
     del state["results"]["eval_action_draws"]  # as a checkpoint written before the key existed
     save_tree(state_file, state)
     assert smoke("sequential", out, demo_dir)["eval_action_draws"] == "shared_then_per_episode"
+
+
+def test_gradient_audit_lands_in_results_and_changes_nothing_learnt(tmp_path, demo_dir):
+    settings = ["algo.feature_reduction=mean", "algo.policy_reduction=sum", "algo.teacher_mode=train_stats"]
+    plain = smoke("spread", tmp_path / "plain", demo_dir, *settings)
+    audited = smoke("spread", tmp_path / "audited", demo_dir, *settings, "train.audit_every=1")
+    assert "audit" not in plain
+    assert audited["losses"] == plain["losses"] and audited["success_matrix"] == plain["success_matrix"]
+    config = json.loads((tmp_path / "audited" / "results.json").read_text())["config"]
+    assert config["algo"]["feature_reduction"] == "mean" and config["algo"]["teacher_mode"] == "train_stats"
+    assert config["algo"]["policy_reduction"] == "sum" and config["train"]["audit_every"] == 1
+    assert set(audited["audit"]) == {"0", "1"}
+    entry = audited["audit"]["1"][0]
+    assert entry["epoch"] == 1 and entry["phase"] == 0 and entry["audited_steps"] == entry["steps"] == 2
+    assert 0.0 <= entry["clip_fraction"] <= 1.0
+    assert set(entry["terms"]) == {"bc", "total"} | ALGO_TERMS["spread"]
+    for term, stats in entry["terms"].items():
+        assert {"value", "trunk_norm", "transformer_norm", "all_norm", "all_cos_bc"} <= set(stats), term
+    assert entry["terms"]["bc"]["all_cos_bc"] == pytest.approx(1.0, abs=1e-4)
+    assert entry["terms"]["distill/image"]["transformer_norm"] == 0.0  # the image tokens precede it
+    # at a stage's first step the student is the teacher: with train_stats the feature terms vanish
+    start = entry["stage_start"]
+    assert start["distill/image"]["value"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_audit_settings_are_refused_in_one_line(tmp_path):
+    for override, key in (("train.audit_every=-1", "train.audit_every"),
+                          ("algo.feature_reduction=avg", "algo.feature_reduction"),
+                          ("algo.policy_reduction=max", "algo.policy_reduction"),
+                          ("algo.teacher_mode=train", "algo.teacher_mode")):  # fmt: skip
+        with pytest.raises(ConfigError, match=key):
+            resolve_config(BENCH, "spread", 0, "smoke", [override])
+
+
+def test_packnet_keeps_its_finetuned_policy_and_schedules_the_finetuning(tmp_path, demo_dir, monkeypatch):
+    """Every phase evaluates its last epoch; the pruned, not finetuned policy is never kept (LIBERO)."""
+    calls, schedules, kept = [], [], []
+
+    def tied_scores(self, stage, epoch, record, phase=0):
+        calls.append((stage, epoch, phase))
+        for position in self.stages[stage] if record else ():
+            self.results["curves"][position].append(0.0)
+            self.results["curve_epochs"][position].append(epoch)
+        return 0.0
+
+    monkeypatch.setattr(Trainer, "_selection_eval", tied_scores)
+    real_finetune, real_optimizer = Trainer._finetune, Trainer._make_optimizer
+
+    def finetune(self, n_epochs):
+        pruned = {k: v.clone() for k, v in self.policy.state_dict().items()}
+        real_finetune(self, n_epochs)
+        kept.append(any(not torch.equal(v, pruned[k]) for k, v in self.policy.state_dict().items()))
+
+    def make_optimizer(self, n_epochs, fresh_policy=False):
+        schedules.append(n_epochs)
+        return real_optimizer(self, n_epochs, fresh_policy)
+
+    monkeypatch.setattr(Trainer, "_finetune", finetune)
+    monkeypatch.setattr(Trainer, "_make_optimizer", make_optimizer)
+    overrides = ["train.n_epochs=3", "algo.post_prune_epochs=2", "eval.every=5", "protocol.n_tasks=1"]
+    smoke("packnet", tmp_path / "run", demo_dir, *overrides)
+    assert calls == [(0, 0, 0), (0, 3, 0), (0, 2, 1)]  # each phase's last epoch is evaluated
+    assert schedules == [3, 2]  # the finetuning's cosine spans its own epochs
+    assert kept == [True]  # every score ties, and still the finetuned policy is what the stage keeps
+
+
+@pytest.mark.parametrize("algo, zero_shot_pass, moved", [
+    ("sequential", True, True), ("sequential", False, False), ("packnet", True, False),
+])  # fmt: skip
+def test_zero_shot_pass_moves_batchnorm_statistics_as_libero_epoch_0(
+    algo, zero_shot_pass, moved, tmp_path, demo_dir, monkeypatch
+):
+    """LIBERO evaluates epoch 0 after a train-mode no-grad pass; PackNet's frozen norms stay put."""
+    from spread.training.checkpoint import load_policy, stage_policy_dir
+
+    seen, real = {}, Trainer._selection_eval
+
+    def spy(self, stage, epoch, record, phase=0):
+        if (stage, epoch, phase) == (1, 0, 0):
+            seen["stats"] = {k: v.clone() for k, v in self.policy.state_dict().items() if "running" in k}
+        return real(self, stage, epoch, record, phase)
+
+    monkeypatch.setattr(Trainer, "_selection_eval", spy)
+    out = tmp_path / "run"
+    smoke(algo, out, demo_dir, f"train.zero_shot_pass={zero_shot_pass}")
+    before = {k: v for k, v in load_policy(stage_policy_dir(out, 0)).state_dict().items() if "running" in k}
+    assert seen["stats"].keys() == before.keys() and before
+    assert any(not torch.equal(seen["stats"][k], before[k]) for k in before) == moved
+
+
+@pytest.mark.parametrize("algo, kept", [("multitask", 2), ("sequential", 0)])
+def test_multitask_keeps_its_last_epoch_as_libero(algo, kept, tmp_path, demo_dir, monkeypatch):
+    """LIBERO's multitask.yaml evaluates nothing in training and keeps the last epoch."""
+
+    def falling_scores(self, stage, epoch, record, phase=0):
+        for position in self.stages[stage] if record else ():
+            self.results["curves"][position].append(1.0 - epoch / 4)
+            self.results["curve_epochs"][position].append(epoch)
+        return 1.0 - epoch / 4
+
+    monkeypatch.setattr(Trainer, "_selection_eval", falling_scores)
+    results = smoke(algo, tmp_path / "run", demo_dir, "train.n_epochs=2")
+    assert results["config"]["eval"]["keep"] == ("last" if algo == "multitask" else "best")
+    assert set(results["best_epochs"]) == {kept}

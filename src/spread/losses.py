@@ -403,6 +403,7 @@ def policy_distillation(
     student_dist: Distribution,
     num_samples: int,
     top_fraction: float = 0.9,
+    reduction: str = "mean",
 ) -> Tensor:
     """Confidence-guided policy distillation: Monte Carlo KL(pi_teacher || pi_student) on confident samples.
 
@@ -411,6 +412,9 @@ def policy_distillation(
     ``M = floor(top_fraction * B)`` with the highest teacher log-probability, and return
 
         mean over states and kept samples of  log pi_teacher(a) - log pi_student(a).
+
+    ``reduction="sum"`` sums the per-state means over the states instead of averaging them, the
+    analogue of Eq. 2's sum over the batch (its scale grows with ``N * L``).
 
     ``top_fraction = 1.0`` is the plain Monte Carlo KL estimate. Below 1 the estimate is biased (it
     ignores the teacher's low-density tails, which is the paper's point); it is still exactly zero when
@@ -435,6 +439,7 @@ def policy_distillation(
             f"event shapes differ: teacher {tuple(teacher_dist.event_shape)}, "
             f"student {tuple(student_dist.event_shape)}"
         )
+    _check_reduction(reduction)
     kept = num_confident_samples(num_samples, top_fraction)
     with torch.no_grad():
         actions = teacher_dist.sample((num_samples,))  # (B, *batch, *event)
@@ -448,4 +453,5 @@ def policy_distillation(
             actions = actions.gather(0, index)
     _check_finite(teacher_logp, "teacher log-probabilities")
     student_logp = student_dist.log_prob(actions)
-    return (teacher_logp - student_logp).mean()
+    per_state = (teacher_logp - student_logp).mean(0)
+    return per_state.sum() if reduction == "sum" else per_state.mean()

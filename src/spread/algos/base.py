@@ -58,6 +58,9 @@ class Part:
     def extend_batch(self, batch: dict, ctx: TrainContext) -> dict:
         return batch
 
+    def after_train_mode(self, ctx: TrainContext) -> None:
+        """The loop just put the policy in train mode (every epoch and before LIBERO's epoch-0 pass)."""
+
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
         return {}
 
@@ -111,6 +114,10 @@ class Method:
         for part in self.parts:
             batch = part.extend_batch(batch, ctx)
         return batch
+
+    def after_train_mode(self, ctx: TrainContext) -> None:
+        for part in self.parts:
+            part.after_train_mode(ctx)
 
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
         terms: dict[str, torch.Tensor] = {}

@@ -8,15 +8,17 @@ from spread.training.config import AlgoConfig
 
 def distillation_parts(cfg: AlgoConfig, kind: str, top_fraction: float) -> list:
     """Teacher + feature + policy distillation; the teacher comes last so it snapshots the final policy."""
-    teacher = Teacher()
+    teacher = Teacher(cfg.teacher_mode)
     weights = {
         "distill/image": cfg.lambda_image,
         "distill/text": cfg.lambda_text,
         "distill/extra": cfg.lambda_extra,
     }
     return [
-        FeatureDistillation(teacher, kind, cfg.rank, weights),
-        PolicyDistillation(teacher, cfg.lambda_policy, cfg.policy_samples, top_fraction),
+        FeatureDistillation(teacher, kind, cfg.rank, weights, cfg.feature_reduction),
+        PolicyDistillation(
+            teacher, cfg.lambda_policy, cfg.policy_samples, top_fraction, cfg.policy_reduction
+        ),
         teacher,
     ]
 

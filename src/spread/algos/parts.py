@@ -57,19 +57,46 @@ class Replay(Part):
             self._ensure_memory(ctx).load_state_dict(state, remembered)
 
 
+TEACHER_MODES = ("eval", "train_stats")
+
+
+def set_teacher_mode(model: nn.Module, mode: str) -> nn.Module:
+    """Put a frozen teacher in ``mode``: "eval", or "train_stats" (BatchNorm on batch statistics).
+
+    "train_stats" normalises each batch by its own statistics, as the train-mode student does, so
+    the two see the same features at identical weights; its running statistics stay as they were
+    (momentum 0) and dropout stays off.
+    """
+    if mode not in TEACHER_MODES:
+        raise ValueError(f"unknown teacher mode {mode!r}; choose from {', '.join(TEACHER_MODES)}")
+    model.eval()
+    if mode == "train_stats":
+        for module in model.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.momentum = 0.0
+                module.train()
+    return model
+
+
 class Teacher(Part):
     """A frozen copy of the policy as it was at the end of the previous stage (pi^{k-1})."""
 
-    def __init__(self):
+    def __init__(self, mode: str = "eval"):
+        if mode not in TEACHER_MODES:
+            raise ValueError(f"unknown teacher mode {mode!r}; choose from {', '.join(TEACHER_MODES)}")
+        self.mode = mode
         self.model: nn.Module | None = None
         self._cache_step: int | None = None
         self._cache = None
 
+    def _freeze(self, model: nn.Module) -> nn.Module:
+        for p in model.parameters():
+            p.requires_grad_(False)
+        return set_teacher_mode(model, self.mode)
+
     def end_task(self, ctx: TrainContext) -> None:
         # runs last among the parts' end_task hooks (methods list it last), on the final policy
-        self.model = copy.deepcopy(ctx.policy).eval()
-        for p in self.model.parameters():
-            p.requires_grad_(False)
+        self.model = self._freeze(copy.deepcopy(ctx.policy))
         self._cache_step = None
 
     def output(self, batch: dict, ctx: TrainContext):
@@ -85,10 +112,9 @@ class Teacher(Part):
 
     def load_state_dict(self, state: dict, ctx: TrainContext) -> None:
         if "model" in state:
-            self.model = copy.deepcopy(ctx.policy).eval()
+            self.model = copy.deepcopy(ctx.policy)
             self.model.load_state_dict(state["model"])
-            for p in self.model.parameters():
-                p.requires_grad_(False)
+            self._freeze(self.model)
         else:
             self.model = None
         self._cache_step = None
@@ -101,7 +127,11 @@ class FeatureDistillation(Part):
     method without it (same gradients, same random numbers).
     """
 
-    def __init__(self, teacher: Teacher, kind: str, rank: int, weights: dict[str, float]):
+    def __init__(
+        self, teacher: Teacher, kind: str, rank: int, weights: dict[str, float], reduction: str = "sum"
+    ):
+        if reduction not in ("sum", "mean"):
+            raise ValueError(f"unknown feature reduction {reduction!r}; choose from sum, mean")
         if kind not in ("subspace", "l2"):
             raise ValueError(f"unknown distillation kind {kind!r}; choose from subspace, l2")
         unknown = set(weights) - set(FEATURE_GROUPS)
@@ -110,12 +140,15 @@ class FeatureDistillation(Part):
                 f"unknown feature groups {sorted(unknown)}; choose from {sorted(FEATURE_GROUPS)}"
             )
         self.teacher, self.kind, self.rank, self.weights = teacher, kind, rank, weights
+        self.reduction = reduction
 
     def _distances(self, teacher: dict, student: dict, modalities: list[str]) -> dict[str, torch.Tensor]:
         if self.kind == "l2":
             return {
                 m: feature_l2_distillation(
-                    latents_to_matrix(teacher[m].float()), latents_to_matrix(student[m].float())
+                    latents_to_matrix(teacher[m].float()),
+                    latents_to_matrix(student[m].float()),
+                    reduction=self.reduction,
                 )
                 for m in modalities
             }
@@ -124,7 +157,10 @@ class FeatureDistillation(Part):
         # the top-r subspace of a D x M matrix has at most M directions, so r is capped at M there.
         rank = min(self.rank or dim, dim, n * length)
         return modality_subspace_losses(
-            {m: teacher[m].float() for m in modalities}, {m: student[m].float() for m in modalities}, rank
+            {m: teacher[m].float() for m in modalities},
+            {m: student[m].float() for m in modalities},
+            rank,
+            reduction=self.reduction,
         )
 
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
@@ -143,15 +179,19 @@ class FeatureDistillation(Part):
 class PolicyDistillation(Part):
     """``distill/policy``: Monte Carlo KL(pi^{k-1} || pi^k) on the top fraction of teacher samples."""
 
-    def __init__(self, teacher: Teacher, weight: float, num_samples: int, top_fraction: float):
+    def __init__(
+        self, teacher: Teacher, weight: float, num_samples: int, top_fraction: float, reduction: str = "mean"
+    ):
         self.teacher, self.weight = teacher, weight
-        self.num_samples, self.top_fraction = num_samples, top_fraction
+        self.num_samples, self.top_fraction, self.reduction = num_samples, top_fraction, reduction
 
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
         if self.teacher.model is None or not self.weight:
             return {}
         teacher_dist = self.teacher.output(batch, ctx).dist
-        kl = policy_distillation(teacher_dist, output.dist, self.num_samples, self.top_fraction)
+        kl = policy_distillation(
+            teacher_dist, output.dist, self.num_samples, self.top_fraction, reduction=self.reduction
+        )
         return {"distill/policy": self.weight * kl}
 
 
@@ -275,11 +315,10 @@ class PackNet(Part):
         self._freeze_norms(ctx.policy)
         self._snapshot(ctx)
 
-    def extend_batch(self, batch: dict, ctx: TrainContext) -> dict:
-        # runs before every forward: the loop calls policy.train() each epoch, and BatchNorm must
-        # not update its running statistics (LIBERO puts norm layers in eval mode in observe())
+    def after_train_mode(self, ctx: TrainContext) -> None:
+        # BatchNorm must not update its running statistics (LIBERO puts norm layers in eval mode
+        # in observe()), and the loop puts the whole policy in train mode every epoch
         self._freeze_norms(ctx.policy)
-        return batch
 
     def after_backward(self, ctx: TrainContext) -> None:
         owner = ctx.stage + 1

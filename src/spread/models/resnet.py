@@ -124,8 +124,9 @@ class FiLMResNetEncoder(nn.Module):
         self._init_weights()
 
     def _init_weights(self) -> None:
-        # torchvision's ResNet initialisation (what LIBERO trains from, since it is not pretrained).
-        for module in self.modules():
+        # torchvision's ResNet initialisation of the ResNet layers (what LIBERO trains from, since
+        # it is not pretrained); the keypoint conv, FiLM and projection keep PyTorch's defaults there.
+        for module in [*self.stem.modules(), *self.blocks.modules()]:
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(module, nn.BatchNorm2d):

@@ -23,8 +23,9 @@ from spread.report.runs import METRIC_NAMES, Protocol, RunResult
 # Config keys that never make two runs different methods: the seed is what we average over;
 # paths, devices, parallelism and logging do not change the learning problem.
 IGNORED_CONFIG_KEYS = frozenset(
-    {"seed", "data.demo_dir", "eval.n_envs", "out", "out_dir", "output_dir", "run_dir", "force", "resume"}
-)
+    {"seed", "data.demo_dir", "eval.n_envs", "out", "out_dir", "output_dir", "run_dir", "force", "resume",
+     "train.audit_every"}  # the audit measures gradients, it changes nothing the run learns
+)  # fmt: skip
 IGNORED_CONFIG_SECTIONS = ("device.", "log.")
 
 

@@ -28,7 +28,7 @@ from spread.report.aggregate import (  # noqa: E402
     per_task_metric,
     seen_success_per_step,
 )
-from spread.report.runs import METRIC_NAMES  # noqa: E402
+from spread.report.runs import METRIC_NAMES, RunResult  # noqa: E402
 from spread.report.tables import ablation_row_label  # noqa: E402
 
 DRIFT_MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
@@ -294,6 +294,58 @@ def ablation_figure(group, benchmark, algo, family, variants, out_dir):
     return _save(fig, out_dir, f"ablation_{benchmark}_{algo}_{family.replace(' ', '_')}")
 
 
+def _audit_series(audit: dict, term: str, key: str) -> tuple[list[int], list[float], list[int]]:
+    """x (epochs counted over the whole run), y, and the x where each later stage starts."""
+    xs, ys, starts, x = [], [], [], 0
+    for stage in sorted(audit, key=int):
+        if x:
+            starts.append(x + 0.5)
+            xs.append(x + 0.5)  # a NaN point: lines break where a new task starts
+            ys.append(float("nan"))
+        for entry in audit[stage]:
+            x += 1
+            value = (entry.get("terms", {}).get(term) or {}).get(key)
+            if value is not None:
+                xs.append(x)
+                ys.append(value)
+    return xs, ys, starts
+
+
+def audit_figure(run: RunResult, out_dir: Path) -> list[Path]:
+    """A run's gradient audit: each term's gradient norm (all parameters) and cosine with BC's."""
+    audit = run.raw.get("audit") or {}
+    terms = sorted({t for entries in audit.values() for e in entries for t in e.get("terms", {})})
+    if not terms:
+        return []
+    colors = {t: plt.get_cmap("tab10")(i % 10) for i, t in enumerate(terms)}
+    fig, (ax_norm, ax_cos) = plt.subplots(1, 2, figsize=(11, 4.0))
+    for term in terms:
+        for ax, key in ((ax_norm, "all_norm"), (ax_cos, "all_cos_bc")):
+            xs, ys, starts = _audit_series(audit, term, key)
+            if key == "all_cos_bc" and term == "bc":
+                continue  # 1 by definition
+            positive = [(x, y) for x, y in zip(xs, ys) if key != "all_norm" or not y <= 0]
+            if any(y == y for _, y in positive):
+                ax.plot(*zip(*positive), marker=".", color=colors[term], label=term)
+    for ax in (ax_norm, ax_cos):
+        for start in starts:
+            ax.axvline(start, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("training epoch over the run (dotted: a new task starts)")
+        ax.grid(alpha=0.3)
+    ax_norm.set_yscale("log")
+    ax_norm.set_ylabel("gradient norm of the term alone (all parameters)")
+    ax_cos.set_ylabel("cosine with the BC gradient")
+    ax_cos.axhline(0, color="grey", lw=0.8, ls="--")
+    ax_cos.set_ylim(-1.05, 1.05)
+    ax_norm.legend(fontsize=8, loc="best")
+    fig.suptitle(
+        f"Gradient audit — {method_name(run.algo)} on {run.benchmark}, seed {run.seed} "
+        f"(train.audit_every={run.config.get('train', {}).get('audit_every')})",
+        fontsize=10,
+    )
+    return _save(fig, out_dir, f"audit_{run.benchmark}_{run.algo}_seed{run.seed}")
+
+
 def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:
     """Every figure this group's runs support; returns the files written."""
     written: list[Path] = []
@@ -305,4 +357,7 @@ def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:
             written += make(group, benchmark, variants, out_dir)
     for (benchmark, algo, family), variants in sorted(group.ablations().items()):
         written += ablation_figure(group, benchmark, algo, family, variants, out_dir)
+    for variant in group.variants:
+        for run in variant.runs:
+            written += audit_figure(run, out_dir)
     return written

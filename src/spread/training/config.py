@@ -68,6 +68,14 @@ class AlgoConfig:
     lambda_policy: float = 0.003
     policy_samples: int = 10  # B: actions sampled from the teacher per (sequence, step)
     top_fraction: float = 0.9  # M = floor(top_fraction * B) most confident samples
+    # the scale of the distillation terms (docs/losses_and_metrics.md, "Distillation scale"):
+    # "sum" = Eq. 2's squared Frobenius norm as printed, growing with D * N * L; "mean" = per element
+    feature_reduction: str = "sum"
+    # "mean" = Eq. 5's average over kept samples and states; "sum" = summed over the batch's states
+    policy_reduction: str = "mean"
+    # the frozen teacher's forward: "eval" (BatchNorm running statistics, no dropout) or
+    # "train_stats" (BatchNorm on the batch's own statistics, as the student sees it; no dropout)
+    teacher_mode: str = "eval"
 
 
 @dataclass
@@ -82,8 +90,18 @@ class TrainConfig:
     warmup_steps: int = 0
     warmup_first_stage: bool = False
     grad_clip: float = 100.0  # 0 = no clipping
-    augment: bool = True  # random 8-px translation + batch colour jitter
+    # LIBERO's epoch 0: a no-grad train-mode pass over the new task before its zero-shot
+    # evaluation, which moves BatchNorm's running statistics (false: evaluate the policy as it is)
+    zero_shot_pass: bool = True
+    # every N optimizer steps, the gradient norm of each loss term alone (trunk, transformer, all)
+    # and its cosine with the BC gradient, into results.json["audit"]; 0 = off (no cost)
+    audit_every: int = 0
+    augment: bool = True  # random 8-px translation + colour jitter
     translation: int = 8
+    # colour jitter (when augment): "sample" = LIBERO ResNet-T's BatchWiseImgColorJitterAug (one
+    # draw per sample, skipped with p 0.1); "batch" = ImgColorJitterAug, one draw per batch (skipped
+    # with p 0.05), what runs before this key used; "off" = translation only
+    color_jitter: str = "sample"
     max_steps_per_epoch: int = 0  # 0 = a full pass over the data
     deterministic: bool = False  # torch deterministic algorithms (bit-identical CPU resume)
 
@@ -95,6 +113,9 @@ class EvalConfig:
     max_steps: int = 600  # 0 = the benchmark's own horizon
     n_envs: int = 20  # env worker processes (LIBERO: 20 in parallel); 0 = step the env in this process
     model_selection: str = "official"  # "official" (LIBERO) | "heldout" (honest)
+    # the policy a stage keeps: "best" evaluated epoch (LIBERO's lifelong methods; ties keep the
+    # earlier) | "last" epoch (LIBERO's multitask.yaml, eval_in_train false: the multitask default)
+    keep: str = "best"
     heldout_episodes: int = 10  # episodes on held-out init states for model selection
 
 
@@ -188,6 +209,8 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
     cfg = RunConfig(benchmark=benchmark, seed=seed, preset=preset)
     cfg.algo.name = algo
     _apply_paper_weights(cfg)
+    if algo == "multitask":
+        cfg.eval.keep = "last"  # LIBERO's multitask.yaml: no model selection
     if preset == "paper":
         return cfg  # the dataclass defaults are LIBERO's / the paper's
     if preset == "quick":
@@ -374,12 +397,17 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_choice("algo.name", cfg.algo.name, __getattr__("ALGO_NAMES"))
     _check_choice("algo.memory_selection", cfg.algo.memory_selection, ("uniform", "first"))
     _check_choice("algo.distill_kind", cfg.algo.distill_kind, ("subspace", "l2"))
+    _check_choice("algo.feature_reduction", cfg.algo.feature_reduction, ("sum", "mean"))
+    _check_choice("algo.policy_reduction", cfg.algo.policy_reduction, ("mean", "sum"))
+    _check_choice("algo.teacher_mode", cfg.algo.teacher_mode, ("eval", "train_stats"))
     _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
+    _check_choice("eval.keep", cfg.eval.keep, ("best", "last"))
     _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
     _check_choice("policy.eval_noise", cfg.policy.eval_noise, ("full", "low"))
     _check_choice("policy.text_norm", cfg.policy.text_norm, ("none", "suite"))
     _check_choice("protocol.name", cfg.protocol.name, PROTOCOL_NAMES)
     _check_choice("device.amp", cfg.device.amp, ("auto", "bf16", "off"))
+    _check_choice("train.color_jitter", cfg.train.color_jitter, ("sample", "batch", "off"))
     if not (cfg.device.device in ("auto", "cpu", "cuda") or cfg.device.device.startswith("cuda:")):
         raise ConfigError(
             f"device.device={cfg.device.device!r} is not valid; choose from auto, cpu, cuda, cuda:N"
@@ -397,6 +425,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("algo.n_memories", cfg.algo.n_memories),
         ("train.max_steps_per_epoch", cfg.train.max_steps_per_epoch),
         ("train.warmup_steps", cfg.train.warmup_steps),
+        ("train.audit_every", cfg.train.audit_every),
         ("train.translation", cfg.train.translation),
         ("eval.max_steps", cfg.eval.max_steps),
         ("eval.n_envs", cfg.eval.n_envs),

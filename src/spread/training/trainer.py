@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import os
 import platform
 import random
@@ -34,6 +35,7 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
+from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
 from spread.training.schedule import TaskSchedule
@@ -156,6 +158,11 @@ def selection_eval_seed(run_seed: int, position: int, stage: int, epoch: int, ph
 def matrix_eval_seed(run_seed: int, position: int, stage: int) -> int:
     """The seed of the success-matrix evaluation of task ``position`` after ``stage``."""
     return derived_seed(run_seed, position, 2, stage)
+
+
+def is_eval_epoch(epoch: int, n_epochs: int, every: int) -> bool:
+    """Evaluate every ``every`` epochs and always after the last one (every phase's end is a candidate)."""
+    return epoch % every == 0 or epoch == n_epochs
 
 
 def eval_init_ids(cfg: RunConfig, bench, task: int, selection: bool) -> list[int]:
@@ -312,7 +319,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)  # the policy's initial weights depend on the seed only
         self.policy = ResNetTPolicy(self.policy_config).to(self.device)
         self.forward = torch.compile(self.policy) if cfg.device.compile else self.policy
-        self.augmenter = Augmenter(cfg.seed + 1, cfg.train.translation, cfg.train.augment)
+        self.audit = GradientAudit(self.policy, cfg.train.audit_every)
+        self.augmenter = Augmenter(
+            cfg.seed + 1, cfg.train.translation, cfg.train.augment, cfg.train.color_jitter
+        )
         self.stream = BatchStream(1, cfg.train.batch_size, cfg.seed + 2)
         self.ctx = TrainContext(policy=self.policy, algo=cfg.algo, device=self.device, seed=cfg.seed)
         self.ctx.task_datasets = [[self.task_datasets[k] for k in stage] for stage in self.stages]
@@ -436,7 +446,7 @@ class Trainer:
         cfg, ctx, policy = self.cfg, self.ctx, self.policy
         dataset = self.stage_dataset(ctx.stage)
         self.stream.n_windows = len(dataset)
-        policy.train()
+        self._train_mode()
         sums: dict[str, float] = {}
         n_steps = 0
         timings = self.results["timings"]
@@ -460,11 +470,18 @@ class Trainer:
                         f"the last checkpoint and results.json in {self.out} are intact"
                     )
             total = sum(terms.values())
+            first_of_stage = epoch == 1 and n_steps == 0
+            if self.audit.due(ctx.step, first_of_stage):
+                self.audit.measure(terms, first_of_stage)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
+            # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks)
+            if cfg.train.grad_clip or self.audit.enabled:
+                clip = cfg.train.grad_clip or math.inf  # inf: measure the norm, clip nothing
+                total_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
+                if self.audit.enabled:
+                    self.audit.clipping(total_norm, clip)
             self.method.after_backward(ctx)
-            if cfg.train.grad_clip:
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.train.grad_clip)
             optimizer.step()
             schedule.after_optimizer_step()
             self.method.after_step(ctx)
@@ -477,6 +494,23 @@ class Trainer:
         timings["steps"] += n_steps
         return {name: value / max(n_steps, 1) for name, value in sums.items()}
 
+    def _train_mode(self) -> None:
+        self.policy.train()
+        self.method.after_train_mode(self.ctx)
+
+    @torch.no_grad()
+    def _zero_shot_pass(self) -> None:
+        """LIBERO's epoch 0: one no-grad pass over the new task's augmented batches in train mode.
+
+        LIBERO computes the zero-shot loss this way before its epoch-0 evaluation, and in train
+        mode BatchNorm moves its running statistics towards the new task's; the epoch-0
+        evaluation, and the epoch-0 policy model selection may keep, carry them.
+        """
+        self._train_mode()
+        with autocast_context(self.cfg, self.device):
+            for batch in self._stage_batches():
+                self.forward(batch)
+
     def _make_optimizer(self, n_epochs: int, fresh_policy: bool = False):
         t = self.cfg.train
         optimizer = torch.optim.AdamW(self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay)
@@ -484,19 +518,37 @@ class Trainer:
         return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, warmup)
 
     def _finetune(self, n_epochs: int) -> None:
-        """PackNet's post-prune finetuning: fresh optimizer, best-by-evaluation, not in the curves."""
+        """PackNet's post-prune finetuning: fresh optimizer, best-by-evaluation, not in the curves.
+
+        As LIBERO's PackNet: the pruned policy before finetuning is never a candidate (its best
+        score starts at -1), so a finetuned epoch is always what the stage keeps; the cosine
+        schedule spans the finetuning's own epochs.
+        """
         stage = self.ctx.stage
-        optimizer, schedule = self._make_optimizer(self.cfg.train.n_epochs)
-        best_score = self._selection_eval(stage, 0, record=False, phase=1)
-        best_state = copy.deepcopy(self.policy.state_dict())
+        optimizer, schedule = self._make_optimizer(n_epochs)
+        best_score, best_state = -1.0, None
         for epoch in range(1, n_epochs + 1):
             self.train_epoch(optimizer, schedule, epoch)
-            if epoch % self.cfg.eval.every == 0:
+            self._record_audit(stage, epoch, phase=1)
+            if is_eval_epoch(epoch, n_epochs, self.cfg.eval.every):
                 score = self._selection_eval(stage, epoch, record=False, phase=1)
                 if score > best_score:
                     best_score, best_state = score, copy.deepcopy(self.policy.state_dict())
             schedule.after_epoch()
-        self.policy.load_state_dict(best_state)
+        if best_state is not None:
+            self.policy.load_state_dict(best_state)
+
+    def _record_audit(self, stage: int, epoch: int, phase: int = 0) -> None:
+        summary = self.audit.epoch_summary()
+        if summary is None:
+            return
+        summary = {"epoch": epoch, "phase": phase, **summary}
+        self.results.setdefault("audit", {}).setdefault(str(stage), []).append(summary)
+        self.logger.scalar("audit/clip_fraction", summary["clip_fraction"] or 0.0, epoch, stage)
+        for term, stats in summary["terms"].items():
+            for key, value in stats.items():
+                if value is not None:
+                    self.logger.scalar(f"audit/{term}/{key}", value, epoch, stage)
 
     # -- checkpoints ------------------------------------------------------------------------
     def _checkpoint(self, progress: dict, optimizer=None, schedule=None, best_state=None) -> None:
@@ -570,6 +622,8 @@ class Trainer:
         stage_start = time.perf_counter()
         if progress is None or progress["epoch"] < 0:
             self.method.start_task(self.ctx)
+            if cfg.train.zero_shot_pass:
+                self._zero_shot_pass()
             best_score = self._selection_eval(stage, 0, record=True)
             best_epoch, best_state = 0, copy.deepcopy(self.policy.state_dict())
             first_epoch = 1
@@ -588,9 +642,10 @@ class Trainer:
             for name, value in means.items():
                 losses.setdefault(name, []).append(value)
                 self.logger.scalar(f"loss/{name}", value, epoch, stage)
-            if epoch % cfg.eval.every == 0:
+            self._record_audit(stage, epoch)
+            if is_eval_epoch(epoch, n_epochs, cfg.eval.every):
                 score = self._selection_eval(stage, epoch, record=True)
-                if score > best_score:
+                if score > best_score or (cfg.eval.keep == "last" and epoch == n_epochs):
                     best_score, best_epoch = score, epoch
                     best_state = copy.deepcopy(self.policy.state_dict())
             schedule.after_epoch()
