@@ -132,10 +132,12 @@ def test_store_ignores_a_folder_whose_pointer_never_moved(tmp_path):
     assert state == {"step": 1}
     store.save(policy, {"step": 2})  # rewrites the stale folder, then moves the pointer
     assert store.load_latest()[1] == {"step": 2}
+    assert (tmp_path / "ckpt" / "ckpt_000000").exists()  # the last two are kept
+    store.save(policy, {"step": 3})
     assert not (tmp_path / "ckpt" / "ckpt_000000").exists()
     (tmp_path / "ckpt" / "latest.json").write_text("{not json")
-    with pytest.raises(CheckpointError, match="corrupt checkpoint pointer"):
-        store.load_latest()
+    with pytest.warns(UserWarning, match="corrupt checkpoint pointer"):  # the newest folder that loads
+        assert store.load_latest()[1] == {"step": 3}
 
 
 def test_saved_policy_stages_come_in_training_order(tmp_path):

@@ -3,13 +3,20 @@
 Each sub-command lives in the module that owns it and exposes ``add_arguments(parser)`` and
 ``run(args) -> int``; this file only dispatches, and imports a module only when its command runs
 (so `spread --help` stays fast and an optional extra is needed only by the command that uses it).
+
+The project's own errors (every exception class defined in a ``spread`` module: ConfigError,
+CheckpointError, DemoFileError, RunLockError, ...) reach the user as one line,
+``spread <cmd>: error: <message>``, and exit status 2; ``spread --debug <cmd>`` or
+``SPREAD_DEBUG=1`` shows the traceback instead. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -22,9 +29,31 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def debug_enabled() -> bool:
+    """True under `spread --debug` or SPREAD_DEBUG=1: show tracebacks, not one-line errors."""
+    return os.environ.get("SPREAD_DEBUG", "").strip() not in ("", "0")
+
+
+def is_project_error(exc: BaseException) -> bool:
+    """An error type of this project (defined in a ``spread`` module), whose message is for the user."""
+    return any(cls.__module__.split(".")[0] == "spread" for cls in type(exc).__mro__)
+
+
+_default_formatwarning = warnings.formatwarning
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    if category.__module__.split(".")[0] == "spread":  # its own warnings name what they are about
+        return f"warning: {message}\n"
+    return _default_formatwarning(message, category, filename, lineno, line)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="spread", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument(
+        "--debug", action="store_true", help="show tracebacks instead of one-line errors (or SPREAD_DEBUG=1)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_module, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -33,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = False
+    while argv and argv[0] == "--debug":
+        debug = True
+        argv.pop(0)
     parser = build_parser()
     if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
@@ -50,7 +83,24 @@ def main(argv: list[str] | None = None) -> int:
     sub_parser = argparse.ArgumentParser(prog=f"spread {name}", description=help_text)
     module.add_arguments(sub_parser)
     args = sub_parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    previous_debug, previous_format = os.environ.get("SPREAD_DEBUG"), warnings.formatwarning
+    if debug:  # for the command's own error handling and the processes it starts, too
+        os.environ["SPREAD_DEBUG"] = "1"
+    warnings.formatwarning = _one_line_warning
+    try:
+        return int(module.run(args) or 0)
+    except Exception as exc:
+        if debug_enabled() or not is_project_error(exc):
+            raise
+        print(f"spread {name}: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = previous_format
+        if debug:
+            if previous_debug is None:
+                os.environ.pop("SPREAD_DEBUG", None)
+            else:
+                os.environ["SPREAD_DEBUG"] = previous_debug
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from spread.cli import debug_enabled
     from spread.report import build_report
     from spread.sweep import RunSpec, SweepError, run_sweep
 
@@ -97,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
             specs, out / "runs", backend="sequential", force=args.force, report=False, log=_log(start)
         )
     except SweepError as err:
+        if debug_enabled():
+            raise
         print(f"spread demo: error: {err}", file=sys.stderr)
         return 2
     finished = [o.spec.run_dir(out / "runs") for o in result.outcomes if o.state != "failed"]

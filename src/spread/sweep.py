@@ -572,6 +572,8 @@ def settings_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from spread.cli import debug_enabled
+
     try:
         specs = grid_from_settings(settings_from_args(args))
         if args.dry_run:
@@ -592,6 +594,8 @@ def run(args: argparse.Namespace) -> int:
         result = run_sweep(specs, args.out, backend=args.backend, force=args.force, report=not args.no_report,
                            **ray_options)  # fmt: skip
     except SweepError as err:
+        if debug_enabled():
+            raise
         print(f"spread sweep: error: {err}", file=sys.stderr)
         return 2
     return 1 if result.failed else 0

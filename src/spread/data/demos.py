@@ -10,14 +10,21 @@ so a recording is reproducible and a resumed one yields the same file as an unin
 Resuming: a finished, valid file is skipped; a ``.partial`` file continues after its last
 complete demo (each demo stores the ``attempt`` it came from); an unreadable partial is
 discarded with a warning; a finished file with fewer demos than asked for is extended.
+
+One process records a file at a time: ``record_task`` holds an ``fcntl`` lock on
+``<task_name>_demo.hdf5.lock`` beside it, so a second recorder of the same file (a second run
+sharing the demo cache) says once that it waits, and then reuses the file the first one finished.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import multiprocessing as mp
 import os
 import queue as queue_module
+import sys
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -120,6 +127,32 @@ def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: in
     return "done" if info.n_demos >= num_demos else "extend"
 
 
+def lock_path(path: str | os.PathLike) -> Path:
+    """The lock file beside a demo file (kept after use: deleting it would let two recorders in)."""
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+@contextlib.contextmanager
+def recording_lock(path: Path):
+    """Hold ``path``'s lock; when another process holds it, say so once and wait for it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_path(path), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            from tqdm.auto import tqdm
+
+            tqdm.write(f"waiting for another process to finish recording {path}", file=sys.stderr)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:  # a file system without flock (some network mounts): record unguarded
+            warnings.warn(f"cannot lock {lock_path(path)} ({exc}); recording without a lock", stacklevel=3)
+        yield
+    finally:
+        os.close(fd)  # drops the lock (as does the death of this process)
+
+
 def record_task(
     bench,
     task_index: int,
@@ -135,6 +168,16 @@ def record_task(
     """Record (or finish recording) ``num_demos`` successful expert demos of one task."""
     task = bench.task(task_index)
     path = Path(out_dir) / demo_file_name(task.name)
+    with recording_lock(path):
+        return _record_task_locked(
+            bench, task_index, path, num_demos, image_size, seed, max_attempts, min_success_rate, on_demo
+        )
+
+
+def _record_task_locked(
+    bench, task_index, path, num_demos, image_size, seed, max_attempts, min_success_rate, on_demo
+) -> Path:
+    task = bench.task(task_index)
     if path.exists():
         state = _finished_file_state(bench, task, path, num_demos, image_size)
         if state == "done":

@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from spread.cli import debug_enabled
     from spread.report.build import build_report
     from spread.report.runs import ResultsError
 
@@ -38,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
                 args.run_dirs, args.out, strict=args.strict, figures=not args.no_figures, videos=args.videos
             )
         except (ResultsError, FileNotFoundError) as err:
+            if debug_enabled():
+                raise
             print(f"spread report: error: {err}", file=sys.stderr)
             return 2
     print(report.markdown_tables())

@@ -9,16 +9,20 @@ Layout of one checkpoint folder::
 
 ``training_state`` holds an arbitrary tree (dicts with str/int keys, lists, tuples, tensors,
 numpy arrays, JSON scalars): tensors go into the safetensors payload, the tree's shape into its
-metadata. Every file is written to a temporary name and ``os.replace``d, and a run's
-``latest.json`` pointer moves only after a whole folder is complete, so a kill at any moment
-leaves the previous checkpoint intact and nothing truncated is ever read as valid.
+metadata. Every file is written to a temporary name, fsynced and ``os.replace``d (and its folder
+fsynced), and a run's ``latest.json`` pointer moves only after a whole folder is complete, so a
+kill at any moment leaves the previous checkpoint intact and nothing truncated is ever read as
+valid. The last two checkpoints are kept: one that fails to load anyway (a bad disk, a copy cut
+short) is reported in one warning and the one before it is used.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +37,31 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, incomplete or does not match the run."""
 
 
+class CheckpointWarning(UserWarning):
+    """A checkpoint that does not load and was passed over for the one before it."""
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (the new name survives a power cut, not only a kill)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms that cannot open a directory
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems that refuse fsync on a directory
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_replace(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb+") as handle:
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -41,6 +70,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -90,9 +120,7 @@ def save_tree(path: Path, tree: Any) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     save_file(tensors, str(tmp), metadata={_TREE_KEY: json.dumps(encoded)})
-    with open(tmp, "rb+") as handle:
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    _fsync_replace(tmp, path)
 
 
 def load_tree(path: Path) -> Any:
@@ -131,7 +159,7 @@ def save_policy(folder: Path, policy: torch.nn.Module) -> None:
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     tmp = folder / f".model.safetensors.tmp{os.getpid()}"
     save_file(state, str(tmp))
-    os.replace(tmp, folder / "model.safetensors")
+    _fsync_replace(tmp, folder / "model.safetensors")
     atomic_write_json(folder / "config.json", policy.config.to_dict())
 
 
@@ -157,27 +185,50 @@ def load_policy(folder: Path, device: str | torch.device = "cpu"):
     return policy.to(device).eval()
 
 
-class CheckpointStore:
-    """Numbered checkpoint folders under ``root`` with an atomically moved ``latest.json`` pointer."""
+_FOLDER = re.compile(r"^ckpt_(\d+)$")
 
-    def __init__(self, root: Path, keep: int = 1):
+
+class CheckpointStore:
+    """Numbered checkpoint folders under ``root`` with an atomically moved ``latest.json`` pointer.
+
+    The newest ``keep`` folders stay. ``load_latest`` walks back from the pointer's folder to the
+    first that loads, warning once for each one it passes over; the next ``save`` then takes the
+    number after the one loaded, replacing the folder that did not load.
+    """
+
+    def __init__(self, root: Path, keep: int = 2):
         self.root = Path(root)
-        self.keep = keep
+        self.keep = max(1, keep)
+        self._loaded: int | None = None  # the number load_latest fell back to, when it did
 
     def save(self, policy: torch.nn.Module, training_state: Any) -> Path:
         self.root.mkdir(parents=True, exist_ok=True)
-        latest = self.latest_number()
+        if self._loaded is not None:
+            latest = self._loaded
+        else:
+            try:
+                latest = self.latest_number()
+            except CheckpointError:  # a corrupt pointer: count on from the folders
+                latest = max(self.folder_numbers(), default=None)
         number = 0 if latest is None else latest + 1
         folder = self.root / f"ckpt_{number:06d}"
-        if folder.exists():  # left by a kill before its pointer moved: never valid, rewrite it
+        if folder.exists():  # left by a kill before its pointer moved, or did not load: rewrite it
             shutil.rmtree(folder)
         save_policy(folder, policy)
         save_tree(folder / "training_state.safetensors", training_state)
         atomic_write_json(self.root / "latest.json", {"folder": folder.name, "number": number})
-        for old in sorted(self.root.glob("ckpt_*")):
-            if old.name != folder.name and int(old.name.split("_")[1]) <= number - self.keep:
-                shutil.rmtree(old, ignore_errors=True)
+        self._loaded = None
+        for old in self.folder_numbers():
+            if old <= number - self.keep:
+                shutil.rmtree(self.root / f"ckpt_{old:06d}", ignore_errors=True)
         return folder
+
+    def folder_numbers(self) -> list[int]:
+        """The numbers of the checkpoint folders present, complete or not, in increasing order."""
+        if not self.root.is_dir():
+            return []
+        matches = (_FOLDER.match(p.name) for p in self.root.iterdir() if p.is_dir())
+        return sorted(int(m.group(1)) for m in matches if m)
 
     def latest_number(self) -> int | None:
         pointer = self.root / "latest.json"
@@ -185,13 +236,42 @@ class CheckpointStore:
             return None
         try:
             return int(json.loads(pointer.read_text())["number"])
-        except (ValueError, KeyError, json.JSONDecodeError) as exc:
+        except (ValueError, KeyError, TypeError, json.JSONDecodeError) as exc:
             raise CheckpointError(f"{pointer}: corrupt checkpoint pointer ({exc})") from None
 
     def load_latest(self) -> tuple[dict[str, torch.Tensor], Any] | None:
-        """``(policy_state, training_state)`` of the newest complete checkpoint, or None."""
-        number = self.latest_number()
-        if number is None:
-            return None
-        folder = self.root / f"ckpt_{number:06d}"
-        return load_policy_state(folder), load_tree(folder / "training_state.safetensors")
+        """``(policy_state, training_state)`` of the newest checkpoint that loads; None before the first.
+
+        Raises ``CheckpointError``, saying what to delete, when checkpoints exist and none loads.
+        """
+        problems = []
+        try:
+            number = self.latest_number()
+        except CheckpointError as exc:  # each folder's files are atomic: try the newest folder first
+            number = None
+            problems.append(str(exc))
+        if number is None and not problems:
+            return None  # no pointer: no checkpoint was ever completed
+        # folders after the pointer's were never completed; the pointer's and earlier ones were
+        candidates = [n for n in self.folder_numbers() if number is None or n <= number]
+        if number is not None and number not in candidates:
+            problems.append(f"{self.root / f'ckpt_{number:06d}'}: checkpoint folder is missing")
+        for n in reversed(candidates):
+            folder = self.root / f"ckpt_{n:06d}"
+            try:
+                loaded = load_policy_state(folder), load_tree(folder / "training_state.safetensors")
+            except CheckpointError as exc:
+                problems.append(str(exc))
+                continue
+            for problem in problems:  # one line for each checkpoint passed over
+                warnings.warn(
+                    f"{problem}; resuming from the previous checkpoint, {folder}",
+                    CheckpointWarning,
+                    stacklevel=2,
+                )
+            self._loaded = None if n == number else n
+            return loaded
+        raise CheckpointError(
+            f"no checkpoint in {self.root} loads ({'; '.join(problems)}); delete {self.root} to start "
+            "this run over from its beginning"
+        )

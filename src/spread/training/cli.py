@@ -9,9 +9,8 @@ Running the same command again resumes the run from its last checkpoint.
 from __future__ import annotations
 
 import argparse
-import sys
 
-from spread.training.config import ALGO_NAMES, PRESET_NAMES, ConfigError
+from spread.training.config import ALGO_NAMES, PRESET_NAMES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,15 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spread.training.trainer import NonFiniteLossError, RunFolderError, run_training
+    # ConfigError, RunFolderError, RunLockError, CheckpointError, ... become one line in spread.cli.main
+    from spread.training.trainer import run_training
 
-    try:
-        results = run_training(
-            args.benchmark, args.algo, args.seed, args.out, args.preset, args.overrides, force=args.force
-        )
-    except (ConfigError, RunFolderError, NonFiniteLossError) as exc:
-        print(f"spread train: error: {exc}", file=sys.stderr)
-        return 2
+    results = run_training(
+        args.benchmark, args.algo, args.seed, args.out, args.preset, args.overrides, force=args.force
+    )
     metrics = results["metrics"]
     print(
         f"{results['benchmark']} {results['algo']} seed {results['seed']}: "

@@ -297,6 +297,27 @@ def _valid_keys(cfg: RunConfig) -> list[str]:
     return keys
 
 
+def _did_you_mean(key: str, valid: typing.Sequence[str]) -> str:
+    """ "did you mean algo.rank? " for the valid key nearest to ``key`` (difflib), or ""."""
+    import difflib
+
+    leaf = key.rsplit(".", 1)[-1]
+    same_leaf = [v for v in valid if v.rsplit(".", 1)[-1] == leaf]  # rank=4 -> algo.rank
+    nearest = same_leaf[:1] or difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+    if not nearest:  # a typo in the leaf only under another section: compare the leaves
+        leaves = {v.rsplit(".", 1)[-1]: v for v in valid}
+        nearest = [leaves[m] for m in difflib.get_close_matches(leaf, list(leaves), n=1, cutoff=0.75)]
+    return f"did you mean {nearest[0]}? " if nearest else ""
+
+
+def _unknown_key(key: str, cfg: RunConfig, quote: bool = True) -> ConfigError:
+    valid = _valid_keys(cfg)
+    name = repr(key) if quote else key
+    return ConfigError(
+        f"unknown config key {name}; {_did_you_mean(key, valid)}valid keys: {', '.join(valid)}"
+    )
+
+
 def _parse_value(key: str, text: str, field_type: Any) -> Any:
     aliases = _ALIASES.get(key, {})
     if text in aliases:
@@ -333,12 +354,12 @@ def apply_overrides(cfg: RunConfig, overrides: typing.Iterable[str]) -> RunConfi
         target: Any = cfg
         for part in parts[:-1]:
             if not dataclasses.is_dataclass(target) or part not in _sections_of(target):
-                raise ConfigError(f"unknown config key {key!r}; valid keys: {', '.join(_valid_keys(cfg))}")
+                raise _unknown_key(key, cfg)
             target = getattr(target, part)
         leaf = parts[-1]
         names = _sections_of(target) if dataclasses.is_dataclass(target) else {}
         if leaf not in names or dataclasses.is_dataclass(getattr(target, leaf)):
-            raise ConfigError(f"unknown config key {key!r}; valid keys: {', '.join(_valid_keys(cfg))}")
+            raise _unknown_key(key, cfg)
         cls = type(target)
         if cls not in hints_cache:
             hints_cache[cls] = typing.get_type_hints(cls)
@@ -355,16 +376,16 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     cfg = RunConfig()
     for name, value in data.items():
         if name not in _sections_of(cfg):
-            raise ConfigError(f"unknown config section {name!r}; valid: {', '.join(_sections_of(cfg))}")
+            sections = list(_sections_of(cfg))
+            hint = _did_you_mean(name, sections)
+            raise ConfigError(f"unknown config section {name!r}; {hint}valid: {', '.join(sections)}")
         current = getattr(cfg, name)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
                 raise ConfigError(f"config section {name!r} must be a mapping, got {type(value).__name__}")
             for key in value:
                 if key not in _sections_of(current):
-                    raise ConfigError(
-                        f"unknown config key {name}.{key}; valid keys: {', '.join(_valid_keys(cfg))}"
-                    )
+                    raise _unknown_key(f"{name}.{key}", cfg, quote=False)
             setattr(cfg, name, type(current)(**value))
         else:
             setattr(cfg, name, value)

@@ -38,6 +38,7 @@ from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
+from spread.training.run_lock import RunLock
 from spread.training.schedule import TaskSchedule
 
 SCHEMA_VERSION = 1
@@ -247,6 +248,7 @@ class Trainer:
                         f"{self.out} holds a run of another configuration ({changed}); choose another --out, "
                         "or pass --force (force=True) to delete that run and start this one"
                     )
+                RunLock(self.out).acquire().release()  # never delete a run another process is training
                 for name in self.OWNED:
                     target = self.out / name
                     if target.is_dir():
@@ -589,6 +591,11 @@ class Trainer:
 
     # -- the run ----------------------------------------------------------------------------
     def run(self) -> dict:
+        """Hold ``out`` (``RunLockError`` at once if another process does), learn, release it."""
+        with RunLock(self.out):
+            return self._run()
+
+    def _run(self) -> dict:
         started = time.perf_counter()
         self._build()
         self.results = self._new_results()

@@ -1,0 +1,213 @@
+"""What users do to the toolkit: two runs on one OUT, two recorders of one demo file, a truncated
+checkpoint, the project's own errors at the command line. Each test reproduces a failure of issue 25.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from spread.training import run_training
+from spread.training.checkpoint import CheckpointError
+
+torch.set_num_threads(1)
+BENCH = "tabletop_object"
+
+
+def run_env():
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("demos")
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory, demo_dir):
+    out = tmp_path_factory.mktemp("finished") / "run"
+    results = run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    return out, results
+
+
+def copy_run(finished_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(finished_run[0], out)
+    return out
+
+
+def checkpoint_folders(out):
+    return sorted((out / "checkpoints").glob("ckpt_*"))
+
+
+def truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def train_argv(out, demo_dir, *extra):
+    return [
+        "train", "--benchmark", BENCH, "--algo", "er", "--out", str(out), "--preset", "smoke",
+        f"data.demo_dir={demo_dir}", *extra,
+    ]  # fmt: skip
+
+
+# ------------------------------------------------------------------ 1. the run folder is held by one process
+
+HOLDER = """
+import sys, time
+import torch
+from spread.training import resolve_config
+from spread.training.trainer import Trainer
+
+torch.set_num_threads(1)
+out, demo_dir = sys.argv[1], sys.argv[2]
+
+def train_epoch(self, *args, **kwargs):  # a run in the middle of its training
+    print("training", flush=True)
+    time.sleep(300)
+
+Trainer.train_epoch = train_epoch
+Trainer(resolve_config("tabletop_object", "er", 0, "smoke", [f"data.demo_dir={demo_dir}"]), out).run()
+"""
+
+
+def test_a_second_run_on_a_held_out_exits_at_once_naming_the_holder(tmp_path, demo_dir, capsys):
+    from spread.cli import main
+
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(out), str(demo_dir)],
+        env=run_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = holder.stdout.readline()
+        assert line.strip() == "training", holder.stderr.read() if holder.poll() is not None else line
+        pointer = (out / "checkpoints" / "latest.json").read_text()
+        started = time.monotonic()
+        code = main(train_argv(out, demo_dir))
+        elapsed = time.monotonic() - started
+        err = capsys.readouterr().err.strip()
+        assert code == 2, err
+        assert len(err.splitlines()) == 1 and err.startswith("spread train: error: ")
+        assert f"pid {holder.pid}" in err and os.uname().nodename in err and "since" in err
+        assert elapsed < 15  # at once: no demos, no policy, no training
+        assert (out / "checkpoints" / "latest.json").read_text() == pointer  # nothing written into it
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.communicate()
+    from spread.training.run_lock import RunLock
+
+    with RunLock(out):  # the holder died: flock released the folder with it
+        pass
+
+
+# ------------------------------------------------------------------ 2. two recorders of one demo file
+
+RECORDER = """
+import sys, time
+from pathlib import Path
+import spread.data.demos as demos
+from spread.benchmarks import get_benchmark
+
+out_dir, barrier, name = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
+real = demos.run_expert_episode
+
+def slow_episode(*args, **kwargs):  # long enough that the two recordings overlap
+    time.sleep(0.3)
+    return real(*args, **kwargs)
+
+demos.run_expert_episode = slow_episode
+bench = get_benchmark("tabletop_object")
+(barrier / f"ready_{name}").touch()
+while not (barrier / f"go_{name}").exists():
+    time.sleep(0.01)
+paths = demos.record_demos(bench, out_dir, tasks=[0], num_demos=2, image_size=32, progress=False)
+print(paths[0], flush=True)
+"""
+
+
+def test_two_recorders_of_one_demo_file_both_succeed(tmp_path):
+    from spread.data.hdf5 import inspect_demo_file, partial_path
+
+    out_dir, barrier = tmp_path / "demos", tmp_path / "barrier"
+    barrier.mkdir()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", RECORDER, str(out_dir), str(barrier), name],
+            env=run_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name in ("a", "b")
+    ]
+    deadline = time.monotonic() + 60
+    while not all((barrier / f"ready_{n}").exists() for n in "ab") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    (barrier / "go_a").touch()
+    time.sleep(0.2)  # the second one starts while the first records, as two terminals would
+    (barrier / "go_b").touch()
+    outputs = [proc.communicate(timeout=120) for proc in procs]
+    for proc, (_, stderr) in zip(procs, outputs):
+        assert proc.returncode == 0, stderr
+    paths = {stdout.strip() for stdout, _ in outputs}
+    assert len(paths) == 1
+    path = out_dir / os.path.basename(paths.pop())
+    assert inspect_demo_file(path).n_demos == 2 and not partial_path(path).exists()
+    waits = [line for _, stderr in outputs for line in stderr.splitlines() if "wait" in line]
+    assert len(waits) == 1 and path.name in waits[0], [stderr for _, stderr in outputs]
+
+
+# ------------------------------------------------------------------ 3. a truncated latest checkpoint
+
+
+def test_a_truncated_latest_checkpoint_falls_back_to_the_previous_one(finished_run, demo_dir, tmp_path):
+    out = copy_run(finished_run, tmp_path)
+    latest = json.loads((out / "checkpoints" / "latest.json").read_text())["folder"]
+    truncate(out / "checkpoints" / latest / "training_state.safetensors")
+    with pytest.warns(UserWarning, match=rf"{latest}.*previous") as caught:
+        results = run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    assert len([w for w in caught if "checkpoint" in str(w.message)]) == 1
+    assert results["status"] == "complete" and results["metrics"] == finished_run[1]["metrics"]
+    assert results["success_matrix"] == finished_run[1]["success_matrix"]
+    assert len(checkpoint_folders(out)) == 2  # the last two are kept
+    # when none loads, the run stops and says what to delete
+    for folder in checkpoint_folders(out):
+        truncate(folder / "training_state.safetensors")
+    with pytest.raises(CheckpointError, match=r"delete .*checkpoints"):
+        run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+
+
+# ------------------------------------------------------------------ 4. the project's errors in one line
+
+
+def test_project_errors_reach_the_cli_user_as_one_line(finished_run, demo_dir, tmp_path, capsys, monkeypatch):
+    from spread.cli import main
+
+    monkeypatch.delenv("SPREAD_DEBUG", raising=False)
+    out = copy_run(finished_run, tmp_path)
+    for folder in checkpoint_folders(out):
+        truncate(folder / "training_state.safetensors")
+    assert main(train_argv(out, demo_dir)) == 2
+    err = capsys.readouterr().err.splitlines()
+    errors = [line for line in err if "error" in line.lower() or "Traceback" in line]
+    assert len(errors) == 1 and errors[0].startswith("spread train: error: ") and "delete" in errors[0], err
+    with pytest.raises(CheckpointError):  # --debug: the traceback instead
+        main(["--debug", *train_argv(out, demo_dir)])
+    monkeypatch.setenv("SPREAD_DEBUG", "1")
+    with pytest.raises(CheckpointError):
+        main(train_argv(out, demo_dir))
+    monkeypatch.delenv("SPREAD_DEBUG")
+    # an unknown key: the nearest valid one first, then the rest
+    assert main(train_argv(tmp_path / "typo", demo_dir, "algo.rnak=3")) == 2
+    err = capsys.readouterr().err
+    assert "did you mean algo.rank?" in err and err.index("did you mean") < err.index("valid keys")
