@@ -347,3 +347,16 @@ def test_multitask_keeps_its_last_epoch_as_libero(algo, kept, tmp_path, demo_dir
     results = smoke(algo, tmp_path / "run", demo_dir, "train.n_epochs=2")
     assert results["config"]["eval"]["keep"] == ("last" if algo == "multitask" else "best")
     assert set(results["best_epochs"]) == {kept}
+
+
+def test_first_stage_epochs_train_the_fresh_policy_longer(tmp_path, demo_dir):
+    results = smoke("er", tmp_path / "run", demo_dir, "train.first_stage_epochs=2", "eval.every=5")
+    assert len(results["losses"]["0"]["bc"]) == 2 and len(results["losses"]["1"]["bc"]) == 1
+    assert results["curve_epochs"] == [[0, 2], [0, 1]]  # each stage evaluates its own last epoch
+
+
+def test_long_preset_is_quick_over_the_whole_stream():
+    quick, long = (resolve_config("tabletop_spatial", "spread", 0, preset) for preset in ("quick", "long"))
+    assert long.protocol.n_tasks == 0 and quick.protocol.n_tasks == 3
+    assert (long.algo.n_memories, long.train.first_stage_epochs, long.train.n_epochs) == (500, 25, 10)
+    assert (long.policy.size, long.data.image_size, long.train.lr) == (quick.policy.size, 32, quick.train.lr)

@@ -6,7 +6,8 @@ any work starts (``validate``), so a typo never silently trains the wrong thing.
 
 Presets:
   ``paper``  LIBERO's training defaults and the SPREAD paper's per-suite loss weights.
-  ``quick``  a laptop CPU on the tabletop suites: small policy, 64x64 images, few epochs.
+  ``quick``  a laptop CPU on the tabletop suites: small policy, 32x32 images, 3 tasks, few epochs.
+  ``long``   ``quick`` over all 10 tasks of a suite with a LIBERO-proportioned replay memory.
   ``smoke``  the smallest run that still exercises every stage (seconds).
 """
 
@@ -30,7 +31,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-PRESET_NAMES = ("paper", "quick", "smoke")
+PRESET_NAMES = ("paper", "quick", "long", "smoke")
 PROTOCOL_NAMES = ("sequential", "pretrain-then-sequential")
 
 
@@ -81,6 +82,7 @@ class AlgoConfig:
 @dataclass
 class TrainConfig:
     n_epochs: int = 50
+    first_stage_epochs: int = 0  # epochs of the first stage (a policy from scratch); 0 = n_epochs
     batch_size: int = 32
     lr: float = 1e-4
     weight_decay: float = 1e-4
@@ -202,6 +204,17 @@ def _apply_paper_weights(cfg: RunConfig) -> None:
         _set_distillation_weights(cfg, *PAPER_WEIGHTS[suite])
 
 
+def _make_long(cfg: RunConfig) -> None:
+    """``quick`` over the whole 10-task stream with a LIBERO-proportioned memory (docs/training.md)."""
+    cfg.protocol.n_tasks = 0  # every task of the suite, LIBERO's stream length
+    # LIBERO keeps 1000 windows of a task's ~5,000-15,000; a tabletop task has ~3,700 (50 demos)
+    cfg.algo.n_memories = 500
+    # a first task from scratch needs ~20 passes (0.85 at 20-25 on tabletop_spatial), a later one
+    # starts from a trained policy and reached 0.85-0.9 after 5 (diag21): the CPU budget goes there
+    cfg.train.first_stage_epochs = 25
+    cfg.train.n_epochs = 10
+
+
 def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunConfig:
     """The preset's config for (benchmark, algo, seed), before user overrides."""
     if preset not in PRESET_NAMES:
@@ -213,7 +226,7 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.eval.keep = "last"  # LIBERO's multitask.yaml: no model selection
     if preset == "paper":
         return cfg  # the dataclass defaults are LIBERO's / the paper's
-    if preset == "quick":
+    if preset in ("quick", "long"):
         # Sized from closed-loop probes on the tabletop suites (docs/training.md, "How quick was
         # sized"): lr 3e-3 learns a task at 32 px / L = 4 where 1e-3 did not in this budget; 50
         # demos = 25 full passes of ~117 steps. Through the trainer, 15 passes left a fresh first
@@ -258,6 +271,8 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
         cfg.eval.heldout_episodes = 5
         cfg.eval.n_envs = 20  # one worker per episode: the policy sees all episodes in one batch
         cfg.protocol.n_tasks = 3
+        if preset == "long":
+            _make_long(cfg)
         return cfg
     # smoke: every stage once, in seconds
     cfg.data.n_demos = 2
@@ -446,6 +461,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("algo.n_memories", cfg.algo.n_memories),
         ("train.max_steps_per_epoch", cfg.train.max_steps_per_epoch),
         ("train.warmup_steps", cfg.train.warmup_steps),
+        ("train.first_stage_epochs", cfg.train.first_stage_epochs),
         ("train.audit_every", cfg.train.audit_every),
         ("train.translation", cfg.train.translation),
         ("eval.max_steps", cfg.eval.max_steps),

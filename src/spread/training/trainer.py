@@ -624,7 +624,7 @@ class Trainer:
 
     def _run_stage(self, stage: int, progress: dict | None, state: dict | None) -> None:
         cfg = self.cfg
-        n_epochs = cfg.train.n_epochs
+        n_epochs = (cfg.train.first_stage_epochs if stage == 0 else 0) or cfg.train.n_epochs
         optimizer, schedule = self._make_optimizer(n_epochs, fresh_policy=stage == 0)
         stage_start = time.perf_counter()
         if progress is None or progress["epoch"] < 0:
