@@ -311,36 +311,50 @@ def _audit_series(audit: dict, term: str, key: str) -> tuple[list[int], list[flo
     return xs, ys, starts
 
 
+AUDIT_PANELS = (
+    ("all_norm", "gradient norm of the term alone, all parameters", "log"),
+    ("trunk_norm", "gradient norm of the term alone, image trunks", "log"),
+    ("trunk_cos_bc", "cosine with the BC gradient, image trunks", "cos"),
+)
+
+
 def audit_figure(run: RunResult, out_dir: Path) -> list[Path]:
-    """A run's gradient audit: each term's gradient norm (all parameters) and cosine with BC's."""
+    """A run's gradient audit: each term's gradient norm (all parameters, trunks) and cosine with BC's."""
     audit = run.raw.get("audit") or {}
     terms = sorted({t for entries in audit.values() for e in entries for t in e.get("terms", {})})
     if not terms:
         return []
     colors = {t: plt.get_cmap("tab10")(i % 10) for i, t in enumerate(terms)}
-    fig, (ax_norm, ax_cos) = plt.subplots(1, 2, figsize=(11, 4.0))
-    for term in terms:
-        for ax, key in ((ax_norm, "all_norm"), (ax_cos, "all_cos_bc")):
-            xs, ys, starts = _audit_series(audit, term, key)
-            if key == "all_cos_bc" and term == "bc":
+    fig, axes = plt.subplots(1, len(AUDIT_PANELS), figsize=(15, 4.0))
+    for ax, (key, ylabel, scale) in zip(axes, AUDIT_PANELS):
+        starts: list[float] = []
+        for term in terms:
+            if scale == "cos" and term == "bc":
                 continue  # 1 by definition
-            positive = [(x, y) for x, y in zip(xs, ys) if key != "all_norm" or not y <= 0]
-            if any(y == y for _, y in positive):
-                ax.plot(*zip(*positive), marker=".", color=colors[term], label=term)
-    for ax in (ax_norm, ax_cos):
+            if key.startswith("trunk") and not any(
+                y for y in _audit_series(audit, term, "trunk_norm")[1] if y == y
+            ):
+                continue  # no gradient on the trunks (older runs recorded a cosine of 0 there)
+            xs, ys, starts = _audit_series(audit, term, key)
+            points = [(x, y) for x, y in zip(xs, ys) if scale != "log" or not y <= 0]  # NaN breaks stay
+            if any(y == y for _, y in points):
+                style = dict(ls="--", lw=1.0, zorder=1) if term == "total" else dict(zorder=2)
+                ax.plot(*zip(*points), marker=".", color=colors[term], label=term, **style)
         for start in starts:
             ax.axvline(start, color="grey", lw=0.8, ls=":")
         ax.set_xlabel("training epoch over the run (dotted: a new task starts)")
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-    ax_norm.set_yscale("log")
-    ax_norm.set_ylabel("gradient norm of the term alone (all parameters)")
-    ax_cos.set_ylabel("cosine with the BC gradient")
-    ax_cos.axhline(0, color="grey", lw=0.8, ls="--")
-    ax_cos.set_ylim(-1.05, 1.05)
-    ax_norm.legend(fontsize=8, loc="best")
+        if scale == "log":
+            ax.set_yscale("log")
+        else:
+            ax.axhline(0, color="grey", lw=0.8, ls="--")
+            ax.set_ylim(-1.05, 1.05)
+    axes[0].legend(fontsize=8, loc="best")
     fig.suptitle(
         f"Gradient audit — {method_name(run.algo)} on {run.benchmark}, seed {run.seed} "
-        f"(train.audit_every={run.config.get('train', {}).get('audit_every')})",
+        f"(train.audit_every={run.config.get('train', {}).get('audit_every')}; "
+        "total dashed; a term with no gradient on the trunks is not drawn there)",
         fontsize=10,
     )
     return _save(fig, out_dir, f"audit_{run.benchmark}_{run.algo}_seed{run.seed}")

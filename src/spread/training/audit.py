@@ -88,8 +88,10 @@ class GradientAudit:
             out[f"{group}_norm"] = vector.norm()
             if bc is not None:
                 reference = _flatten(bc, indices)
-                denominator = (vector.norm() * reference.norm()).clamp_min(1e-30)
-                out[f"{group}_cos_bc"] = ((vector @ reference) / denominator).clamp(-1.0, 1.0)
+                denominator = vector.norm() * reference.norm()
+                cosine = ((vector @ reference) / denominator.clamp_min(1e-30)).clamp(-1.0, 1.0)
+                # undefined (NaN, then None in results.json) where either gradient is zero
+                out[f"{group}_cos_bc"] = torch.where(denominator > 0, cosine, torch.nan)
         return out
 
     def clipping(self, total_norm: torch.Tensor, clip: float) -> None:
