@@ -408,3 +408,39 @@ def test_no_valid_run_lists_every_file_and_why(tmp_path: Path) -> None:
     assert f"{tmp_path / 'tabletop_object/er/default/seed0/results.json'}: not valid JSON" in message
     assert "seed1/results.json: the top level must be a JSON object, not a list" in message
     assert info.value.path is None
+
+
+def test_an_audited_run_gets_its_gradient_audit_figure(tmp_path: Path, monkeypatch) -> None:
+    """One figure per audited run, with a line per term on each panel that can show it."""
+    import spread.report.figures as figures
+
+    entry = {"epoch": 1, "phase": 0, "steps": 4, "audited_steps": 2, "clip_fraction": 1.0, "grad_norm": 300.0,
+             "terms": {"bc": {"value": -3.0, "all_norm": 300.0, "trunk_norm": 0.3, "transformer_norm": 2.0,
+                              "all_cos_bc": 1.0, "trunk_cos_bc": 1.0},
+                       "distill/image": {"value": 0.5, "all_norm": 20.0, "trunk_norm": 20.0,
+                                         "transformer_norm": 0.0, "all_cos_bc": 0.01, "trunk_cos_bc": 0.1},
+                       "distill/text": {"value": 0.01, "all_norm": 0.4, "trunk_norm": 0.0,
+                                        "transformer_norm": 0.0, "all_cos_bc": 0.0,
+                                        "trunk_cos_bc": None}}}  # fmt: skip
+    root = tmp_path / "runs"
+    write_run(root, synthetic_results("spread", 0, audit={"0": [entry], "1": [entry, entry]}))
+    write_run(root, synthetic_results("er", 0))
+    drawn = []
+    real_plot = figures.plt.Axes.plot
+    monkeypatch.setattr(
+        figures.plt.Axes, "plot", lambda ax, *a, **k: drawn.append(k.get("label")) or real_plot(ax, *a, **k)
+    )
+    written = figures.audit_figure(read_results(root / "tabletop_object/spread/default/seed0/results.json"),
+                                   tmp_path / "figures")  # fmt: skip
+    assert {p.name for p in written} == {
+        "audit_tabletop_object_spread_seed0.png",
+        "audit_tabletop_object_spread_seed0.pdf",
+    }
+    # all parameters: bc, image, text; trunks: bc and image (text has none there); cosine: image
+    assert drawn == ["bc", "distill/image", "distill/text", "bc", "distill/image", "distill/image"]
+    assert (
+        figures.audit_figure(read_results(root / "tabletop_object/er/default/seed0/results.json"), tmp_path)
+        == []
+    )
+    report = build_report([root], tmp_path / "report")
+    assert any(p.name == "audit_tabletop_object_spread_seed0.png" for g in report.groups for p in g.files)
