@@ -122,14 +122,20 @@ def test_spread_with_all_weights_zero_equals_er():
         assert torch.equal(a, b), name
 
 
-def test_feature_distillation_matches_the_loss_functions():
-    _, policy, _, ctx = make_setup("spread")
-    batch = batches_of(ctx, n=1, size=4)[0]
+def teacher_of(ctx, policy, noise: float) -> Teacher:
+    """A frozen teacher of the policy as it is, then the policy (the student) moved by ``noise``."""
     teacher = Teacher()
     teacher.end_task(ctx)
     with torch.no_grad():
         for p in policy.parameters():
-            p.add_(0.01 * torch.randn_like(p))
+            p.add_(noise * torch.randn_like(p))
+    return teacher
+
+
+def test_feature_distillation_matches_the_loss_functions():
+    _, policy, _, ctx = make_setup("spread")
+    batch = batches_of(ctx, n=1, size=4)[0]
+    teacher = teacher_of(ctx, policy, 0.01)
     output = policy(batch)
     weights = {"distill/image": 2.0, "distill/text": 3.0, "distill/extra": 5.0}
     for kind in ("subspace", "l2"):
@@ -310,11 +316,7 @@ def test_only_packnet_adapts_the_policy_per_task_at_evaluation():
 def test_feature_reduction_mean_divides_eq2_by_every_element():
     _, policy, _, ctx = make_setup("spread")
     batch = batches_of(ctx, n=1, size=4)[0]
-    teacher = Teacher()
-    teacher.end_task(ctx)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.01 * torch.randn_like(p))
+    teacher = teacher_of(ctx, policy, 0.01)
     output = policy(batch)
     n, length, dim = output.latents["agentview"].shape
     weights = {"distill/image": 2.0, "distill/extra": 3.0}
@@ -330,11 +332,7 @@ def test_feature_reduction_mean_divides_eq2_by_every_element():
 def test_policy_reduction_sum_adds_the_per_state_kl_over_the_batch():
     _, policy, _, ctx = make_setup("spread")
     batch = batches_of(ctx, n=1, size=4)[0]
-    teacher = Teacher()
-    teacher.end_task(ctx)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.05 * torch.randn_like(p))
+    teacher = teacher_of(ctx, policy, 0.05)
     output = policy(batch)
     states = output.dist.batch_shape.numel()
     values = {}
