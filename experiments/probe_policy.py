@@ -270,8 +270,6 @@ def teacher_floor(stage: int, n_batches: int, results: dict, cfg, policy) -> Non
     from spread.algos.parts import TEACHER_MODES, FeatureDistillation, Replay, Teacher
     from spread.data.dataset import to_policy_batch
 
-    if stage + 1 >= len(results["stages"]):
-        raise SystemExit(f"--teacher-floor needs a stage after {stage} to take its batches from")
     a = cfg.algo
     weights = {
         "distill/image": a.lambda_image,

@@ -85,10 +85,10 @@ class GradientAudit:
         out = {"value": value.detach().float()}
         for group, indices in self.groups.items():
             vector = _flatten(grads, indices)
-            out[f"{group}_norm"] = vector.norm()
+            norm = out[f"{group}_norm"] = vector.norm()
             if bc is not None:
                 reference = _flatten(bc, indices)
-                denominator = vector.norm() * reference.norm()
+                denominator = norm * reference.norm()
                 cosine = ((vector @ reference) / denominator.clamp_min(1e-30)).clamp(-1.0, 1.0)
                 # undefined (NaN, then None in results.json) where either gradient is zero
                 out[f"{group}_cos_bc"] = torch.where(denominator > 0, cosine, torch.nan)
