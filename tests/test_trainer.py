@@ -272,7 +272,9 @@ def test_audit_settings_are_refused_in_one_line(tmp_path):
     for override, key in (("train.audit_every=-1", "train.audit_every"),
                           ("algo.feature_reduction=avg", "algo.feature_reduction"),
                           ("algo.policy_reduction=max", "algo.policy_reduction"),
-                          ("algo.teacher_mode=train", "algo.teacher_mode")):  # fmt: skip
+                          ("algo.teacher_mode=train", "algo.teacher_mode"),
+                          ("eval.keep=first", "eval.keep"),
+                          ("train.first_stage_epochs=-1", "train.first_stage_epochs")):  # fmt: skip
         with pytest.raises(ConfigError, match=key):
             resolve_config(BENCH, "spread", 0, "smoke", [override])
 
