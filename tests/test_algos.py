@@ -152,6 +152,43 @@ def test_feature_distillation_matches_the_loss_functions():
         torch.testing.assert_close(terms["distill/extra"], 5.0 * (dist("joint") + dist("gripper")))
 
 
+def test_distill_on_replay_compares_teacher_and_student_on_the_replayed_windows_only():
+    _, policy, method, ctx = make_setup("spread", ["algo.replay_batch_size=5", "algo.distill_on=replay"])
+    method.start_task(ctx)
+    method.end_task(ctx)  # task 0 remembered; the teacher is the policy as it is
+    ctx.stage, ctx.step = 1, 1
+    batch = to_policy_batch(method.extend_batch(ctx.task_datasets[1][0].gather(torch.arange(3)), ctx), "cpu")
+    assert ctx.replay_start == 3 and len(batch["actions"]) == 8
+    teacher = next(p for p in method.parts if isinstance(p, Teacher))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    output = policy(batch)
+    teacher_out, student_out = teacher.outputs(batch, output, ctx)
+    replayed = {k: v[3:] for k, v in batch.items()}
+    with torch.no_grad():
+        expected = teacher.model(replayed)
+    torch.testing.assert_close(teacher_out.latents["agentview"], expected.latents["agentview"])
+    torch.testing.assert_close(student_out.latents["joint"], output.latents["joint"][3:])
+    torch.testing.assert_close(
+        student_out.dist.log_prob(batch["actions"][3:]), output.dist.log_prob(batch["actions"])[3:]
+    )
+    terms = FeatureDistillation(teacher, "subspace", 4, {"distill/text": 1.0}).loss_terms(batch, output, ctx)
+    t, s = latents_to_matrix(expected.latents["language"]), latents_to_matrix(output.latents["language"][3:])
+    torch.testing.assert_close(terms["distill/text"], subspace_distillation(t, s, 4))
+    teacher.distill_on = "batch"
+    ctx.step += 1  # a new step: the teacher's cached forward is of the replayed windows
+    on_batch = FeatureDistillation(teacher, "subspace", 4, {"distill/text": 1.0}).loss_terms(
+        batch, output, ctx
+    )
+    assert not torch.allclose(on_batch["distill/text"], terms["distill/text"])
+    teacher.distill_on, ctx.replay_start = "replay", None
+    with pytest.raises(RuntimeError, match="no replayed windows"):
+        teacher.outputs(batch, output, ctx)
+    with pytest.raises(ValueError, match="distill_on"):
+        Teacher("eval", "current")
+
+
 def test_subspace_rank_is_capped_by_the_samples_of_a_short_batch():
     """A batch with fewer samples (N*L) than the rank distils the top-(N*L) subspace instead of failing."""
     _, policy, _, ctx = make_setup("spread")
@@ -360,7 +397,10 @@ def test_teacher_train_stats_sees_the_features_a_train_mode_student_sees():
             module.train()
     with torch.no_grad():
         student = policy(batch).latents["agentview"]
-        by_mode = {mode: t.output(batch, ctx).latents["agentview"] for mode, t in teachers.items()}
+        output = policy(batch)
+        by_mode = {
+            mode: t.outputs(batch, output, ctx)[0].latents["agentview"] for mode, t in teachers.items()
+        }
     torch.testing.assert_close(by_mode["train_stats"], student)
     assert (by_mode["eval"] - student).abs().max() > 1e-3
     for key, value in teachers["train_stats"].model.state_dict().items():
@@ -374,9 +414,15 @@ def test_teacher_train_stats_sees_the_features_a_train_mode_student_sees():
 def test_distillation_settings_reach_the_parts():
     cfg = apply_overrides(
         make_preset("smoke", "tabletop_object", "spread"),
-        ["algo.feature_reduction=mean", "algo.policy_reduction=sum", "algo.teacher_mode=train_stats"],
+        [
+            "algo.feature_reduction=mean",
+            "algo.policy_reduction=sum",
+            "algo.teacher_mode=train_stats",
+            "algo.distill_on=replay",
+        ],
     )
     parts = {type(p).__name__: p for p in build_method(cfg.algo).parts}
     assert parts["FeatureDistillation"].reduction == "mean"
     assert parts["PolicyDistillation"].reduction == "sum"
     assert parts["Teacher"].mode == "train_stats"
+    assert parts["Teacher"].distill_on == "replay"

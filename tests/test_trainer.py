@@ -274,9 +274,12 @@ def test_audit_settings_are_refused_in_one_line(tmp_path):
                           ("algo.policy_reduction=max", "algo.policy_reduction"),
                           ("algo.teacher_mode=train", "algo.teacher_mode"),
                           ("eval.keep=first", "eval.keep"),
-                          ("train.first_stage_epochs=-1", "train.first_stage_epochs")):  # fmt: skip
+                          ("train.first_stage_epochs=-1", "train.first_stage_epochs"),
+                          ("algo.distill_on=current", "algo.distill_on")):  # fmt: skip
         with pytest.raises(ConfigError, match=key):
             resolve_config(BENCH, "spread", 0, "smoke", [override])
+    with pytest.raises(ConfigError, match="needs a replay memory"):
+        resolve_config(BENCH, "spread", 0, "smoke", ["algo.distill_on=replay", "algo.n_memories=0"])
 
 
 def test_packnet_keeps_its_finetuned_policy_and_schedules_the_finetuning(tmp_path, demo_dir, monkeypatch):

@@ -40,8 +40,8 @@ class TrainContext:
     task_datasets: list = field(default_factory=list)  # per stage so far: its tasks' SequenceDatasets
     optimizer: torch.optim.Optimizer | None = None
     step: int = 0
-    # set by the trainer: forward of the frozen teacher on this step's batch, memoised per step
-    teacher_output: Callable[[dict], Any] | None = None
+    # set by replay each step: where the replayed windows begin in the step's batch (None: no replay)
+    replay_start: int | None = None
     # set by the trainer: train the current stage for n more epochs with a fresh optimizer and
     # model selection by evaluation (PackNet's post-prune finetuning)
     finetune: Callable[[int], None] | None = None

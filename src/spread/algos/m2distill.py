@@ -8,7 +8,7 @@ from spread.training.config import AlgoConfig
 
 def distillation_parts(cfg: AlgoConfig, kind: str, top_fraction: float) -> list:
     """Teacher + feature + policy distillation; the teacher comes last so it snapshots the final policy."""
-    teacher = Teacher(cfg.teacher_mode)
+    teacher = Teacher(cfg.teacher_mode, cfg.distill_on)
     weights = {
         "distill/image": cfg.lambda_image,
         "distill/text": cfg.lambda_text,

@@ -15,6 +15,8 @@ from spread.losses import (
     modality_subspace_losses,
     policy_distillation,
 )
+from spread.models.gmm import slice_gmm
+from spread.models.policy import PolicyOutput
 
 # loss-term name -> the policy latents (MODALITIES) it distils, as the paper groups them
 FEATURE_GROUPS = {
@@ -40,7 +42,9 @@ class Replay(Part):
         self._ensure_memory(ctx)
 
     def extend_batch(self, batch: dict, ctx: TrainContext) -> dict:
-        return self._ensure_memory(ctx).mix(batch)
+        memory = self._ensure_memory(ctx)
+        ctx.replay_start = len(batch["actions"]) if len(memory) else None
+        return memory.mix(batch)
 
     def end_task(self, ctx: TrainContext) -> None:
         memory = self._ensure_memory(ctx)
@@ -78,13 +82,23 @@ def set_teacher_mode(model: nn.Module, mode: str) -> nn.Module:
     return model
 
 
-class Teacher(Part):
-    """A frozen copy of the policy as it was at the end of the previous stage (pi^{k-1})."""
+DISTILL_ON = ("batch", "replay")
 
-    def __init__(self, mode: str = "eval"):
+
+class Teacher(Part):
+    """A frozen copy of the policy as it was at the end of the previous stage (pi^{k-1}).
+
+    ``distill_on`` picks the windows the distillation terms compare teacher and student on: the
+    whole step's batch, or only its replayed windows (which the replay part marks in
+    ``ctx.replay_start``).
+    """
+
+    def __init__(self, mode: str = "eval", distill_on: str = "batch"):
         if mode not in TEACHER_MODES:
             raise ValueError(f"unknown teacher mode {mode!r}; choose from {', '.join(TEACHER_MODES)}")
-        self.mode = mode
+        if distill_on not in DISTILL_ON:
+            raise ValueError(f"unknown distill_on {distill_on!r}; choose from {', '.join(DISTILL_ON)}")
+        self.mode, self.distill_on = mode, distill_on
         self.model: nn.Module | None = None
         self._cache_step: int | None = None
         self._cache = None
@@ -99,13 +113,28 @@ class Teacher(Part):
         self.model = self._freeze(copy.deepcopy(ctx.policy))
         self._cache_step = None
 
-    def output(self, batch: dict, ctx: TrainContext):
-        """The teacher's PolicyOutput on this step's batch, computed once per step."""
+    def _start(self, ctx: TrainContext) -> int:
+        if self.distill_on == "batch":
+            return 0
+        if ctx.replay_start is None:
+            raise RuntimeError("distill_on=replay, but this step's batch has no replayed windows")
+        return ctx.replay_start
+
+    def outputs(
+        self, batch: dict, output: PolicyOutput, ctx: TrainContext
+    ) -> tuple[PolicyOutput, PolicyOutput]:
+        """(teacher, student) outputs on the distilled windows; the teacher's computed once per step."""
+        start = self._start(ctx)
         if self._cache_step != ctx.step:
             with torch.no_grad():
-                self._cache = self.model(batch)
+                self._cache = self.model(batch if start == 0 else {k: v[start:] for k, v in batch.items()})
             self._cache_step = ctx.step
-        return self._cache
+        if start:
+            output = PolicyOutput(
+                slice_gmm(output.dist, slice(start, None)),
+                {name: latent[start:] for name, latent in output.latents.items()},
+            )
+        return self._cache, output
 
     def state_dict(self) -> dict:
         return {} if self.model is None else {"model": dict(self.model.state_dict())}
@@ -166,11 +195,11 @@ class FeatureDistillation(Part):
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
         if self.teacher.model is None or not any(self.weights.values()):
             return {}
-        teacher_latents = self.teacher.output(batch, ctx).latents
+        teacher, student = self.teacher.outputs(batch, output, ctx)
         active = {name: weight for name, weight in self.weights.items() if weight}
         modalities = [m for name in active for m in FEATURE_GROUPS[name]]
         # one batched eigendecomposition for every distilled modality (they share (N, L, D))
-        distances = self._distances(teacher_latents, output.latents, modalities)
+        distances = self._distances(teacher.latents, student.latents, modalities)
         return {
             name: weight * sum(distances[m] for m in FEATURE_GROUPS[name]) for name, weight in active.items()
         }
@@ -188,9 +217,9 @@ class PolicyDistillation(Part):
     def loss_terms(self, batch: dict, output, ctx: TrainContext) -> dict[str, torch.Tensor]:
         if self.teacher.model is None or not self.weight:
             return {}
-        teacher_dist = self.teacher.output(batch, ctx).dist
+        teacher, student = self.teacher.outputs(batch, output, ctx)
         kl = policy_distillation(
-            teacher_dist, output.dist, self.num_samples, self.top_fraction, reduction=self.reduction
+            teacher.dist, student.dist, self.num_samples, self.top_fraction, reduction=self.reduction
         )
         return {"distill/policy": self.weight * kl}
 

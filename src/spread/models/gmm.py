@@ -71,10 +71,20 @@ class GMMHead(nn.Module):
             scales = torch.full_like(means, LOW_NOISE_STD)
         else:
             scales = F.softplus(self.scale_layer(shared)).view(mode_shape) + self.min_std
-        logits = self.logits_layer(shared)
-        # Parameters are valid by construction (scale >= min_std), so skip torch's per-call checks.
-        components = D.Independent(D.Normal(loc=means, scale=scales, validate_args=False), 1)
-        return D.MixtureSameFamily(D.Categorical(logits=logits, validate_args=False), components)
+        return gmm(means, scales, self.logits_layer(shared))
+
+
+def gmm(means: torch.Tensor, scales: torch.Tensor, logits: torch.Tensor) -> D.MixtureSameFamily:
+    """The head's distribution from its (..., K, A) means and scales and (..., K) mode logits."""
+    # Parameters are valid by construction (scale >= min_std), so skip torch's per-call checks.
+    components = D.Independent(D.Normal(loc=means, scale=scales, validate_args=False), 1)
+    return D.MixtureSameFamily(D.Categorical(logits=logits, validate_args=False), components)
+
+
+def slice_gmm(dist: D.MixtureSameFamily, index) -> D.MixtureSameFamily:
+    """``dist`` restricted to ``index`` of its first batch dimension (gradients flow through)."""
+    normal = dist.component_distribution.base_dist
+    return gmm(normal.loc[index], normal.scale[index], dist.mixture_distribution.logits[index])
 
 
 def sample_gmm(dist: D.MixtureSameFamily, generator: Generators = None) -> torch.Tensor:

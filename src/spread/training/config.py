@@ -77,6 +77,9 @@ class AlgoConfig:
     # the frozen teacher's forward: "eval" (BatchNorm running statistics, no dropout) or
     # "train_stats" (BatchNorm on the batch's own statistics, as the student sees it; no dropout)
     teacher_mode: str = "eval"
+    # the windows the distillation terms see: "batch" = current + replayed (the paper's D^k u D^k-hat),
+    # "replay" = the replayed windows only (the teacher's forward then runs on those alone)
+    distill_on: str = "batch"
 
 
 @dataclass
@@ -436,6 +439,13 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_choice("algo.feature_reduction", cfg.algo.feature_reduction, ("sum", "mean"))
     _check_choice("algo.policy_reduction", cfg.algo.policy_reduction, ("mean", "sum"))
     _check_choice("algo.teacher_mode", cfg.algo.teacher_mode, ("eval", "train_stats"))
+    _check_choice("algo.distill_on", cfg.algo.distill_on, ("batch", "replay"))
+    if (
+        cfg.algo.distill_on == "replay"
+        and cfg.algo.n_memories == 0
+        and cfg.algo.name in ("spread", "m2distill")
+    ):
+        raise ConfigError("algo.distill_on=replay needs a replay memory; algo.n_memories is 0")
     _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
     _check_choice("eval.keep", cfg.eval.keep, ("best", "last"))
     _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
