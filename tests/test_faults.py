@@ -211,3 +211,107 @@ def test_project_errors_reach_the_cli_user_as_one_line(finished_run, demo_dir, t
     assert main(train_argv(tmp_path / "typo", demo_dir, "algo.rnak=3")) == 2
     err = capsys.readouterr().err
     assert "did you mean algo.rank?" in err and err.index("did you mean") < err.index("valid keys")
+
+
+# ------------------------------------------------------------------ 5. SIGINT / SIGTERM: stop, resume
+
+DETERMINISTIC = [
+    "train.deterministic=true", "device.device=cpu", "device.num_threads=1",
+    "train.n_epochs=2", "train.max_steps_per_epoch=4",
+]  # fmt: skip
+
+
+def stop_after_steps(monkeypatch, n_steps: int, signum=signal.SIGTERM):
+    """Make the trainer see a stop request (as its signal handler sets it) after ``n_steps`` steps."""
+    from spread.training.trainer import Trainer
+
+    build = Trainer._build
+
+    def build_then_count(self):
+        build(self)
+        policy, calls = self.forward, []
+
+        def forward(batch):
+            calls.append(1)
+            if len(calls) == n_steps + 1:  # the zero-shot pass and evaluation run under no_grad
+                self.stop.signum = signum
+            return policy(batch)
+
+        self.forward = lambda batch: forward(batch) if torch.is_grad_enabled() else policy(batch)
+
+    monkeypatch.setattr(Trainer, "_build", build_then_count)
+
+
+def test_a_signal_stops_at_a_step_boundary_and_the_same_command_resumes(demo_dir, tmp_path, monkeypatch):
+    from spread.training.trainer import TrainingInterrupted
+
+    args = ["m2distill", 0]
+    straight = run_training(
+        BENCH, *args, tmp_path / "straight", "smoke", [f"data.demo_dir={demo_dir}", *DETERMINISTIC]
+    )
+    out = tmp_path / "stopped"
+    with monkeypatch.context() as patch:
+        stop_after_steps(patch, 5)  # inside stage 0's epoch 2 (4 steps per epoch)
+        with pytest.raises(TrainingInterrupted, match=r"stopped by SIGTERM in epoch 2 of stage 0 \(step 6\)"):
+            run_training(BENCH, *args, out, "smoke", [f"data.demo_dir={demo_dir}", *DETERMINISTIC])
+    from spread.training.checkpoint import CheckpointStore
+
+    _, state = CheckpointStore(out / "checkpoints").load_latest()
+    assert state["progress"]["epoch"] == 1 and state["progress"]["partial"]["steps"] == 2
+    assert state["step"] == 6
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are put back
+    resumed = run_training(BENCH, *args, out, "smoke", [f"data.demo_dir={demo_dir}", *DETERMINISTIC])
+    assert resumed["timings"]["resumed"] == 1 and resumed["timings"]["steps"] == straight["timings"]["steps"]
+    drop = ("timings",)
+    assert {k: v for k, v in resumed.items() if k not in drop} == {
+        k: v for k, v in straight.items() if k not in drop
+    }
+
+
+def test_ctrl_c_on_the_command_line_exits_130_in_one_line_and_resumes(demo_dir, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "spread.cli", *train_argv(out, demo_dir, *DETERMINISTIC)]
+    proc = subprocess.Popen(cmd, env=run_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    latest = out / "checkpoints" / "latest.json"
+    while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    lines = [line for line in err.splitlines() if line.startswith("spread train:")]
+    assert len(lines) == 1 and "stopped by SIGINT" in lines[0] and "Traceback" not in err, err
+    done = subprocess.run(cmd, env=run_env(), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / "results.json").read_text())["status"] == "complete"
+
+
+# ------------------------------------------------------------------ 6. a non-finite gradient
+
+
+def test_a_nan_gradient_stops_before_the_step_and_keeps_the_checkpoint_finite(
+    demo_dir, tmp_path, monkeypatch
+):
+    from spread.training.checkpoint import CheckpointStore
+    from spread.training.trainer import NonFiniteLossError, Trainer
+
+    build = Trainer._build
+
+    def build_with_nan_gradient(self):
+        build(self)
+        policy = self.forward
+
+        def forward(batch):
+            output = policy(batch)
+            if torch.is_grad_enabled():  # the loss stays finite; only the backward pass breaks
+                output.latents["agentview"].register_hook(lambda grad: grad * float("nan"))
+            return output
+
+        self.forward = forward
+
+    monkeypatch.setattr(Trainer, "_build", build_with_nan_gradient)
+    out = tmp_path / "nan"
+    with pytest.raises(NonFiniteLossError, match=r"gradient norm is nan at step 0 \(stage 0.*loss terms bc "):
+        run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    policy_state, _ = CheckpointStore(out / "checkpoints").load_latest()
+    assert all(torch.isfinite(v).all() for v in policy_state.values() if v.is_floating_point())

@@ -89,11 +89,17 @@ def main(argv: list[str] | None = None) -> int:
     warnings.formatwarning = _one_line_warning
     try:
         return int(module.run(args) or 0)
+    except KeyboardInterrupt:  # a second Ctrl-C: what was written last is intact
+        if debug_enabled():
+            raise
+        print(f"spread {name}: interrupted", file=sys.stderr)
+        return 130
     except Exception as exc:
         if debug_enabled() or not is_project_error(exc):
             raise
-        print(f"spread {name}: error: {exc}", file=sys.stderr)
-        return 2
+        status = getattr(exc, "exit_status", 2)  # a stop on request (a signal) is not an error
+        print(f"spread {name}: {'error: ' if status == 2 else ''}{exc}", file=sys.stderr)
+        return status
     finally:
         warnings.formatwarning = previous_format
         if debug:

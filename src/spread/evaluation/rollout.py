@@ -17,6 +17,7 @@ import atexit
 import hashlib
 import multiprocessing as mp
 import pickle
+import signal
 import time
 import traceback
 from collections import deque
@@ -102,6 +103,8 @@ def _close_env(env) -> None:
 
 def _worker_main(conn) -> None:
     """A worker process: builds envs on request and answers reset/step commands."""
+    # Ctrl-C in a terminal reaches the whole process group; the parent decides when workers stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     env, env_key = None, None
     while True:
         try:

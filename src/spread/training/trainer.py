@@ -14,6 +14,8 @@ A checkpoint (policy, optimizer, lr schedule, method state, RNG states, results 
 after the epoch-0 evaluation, after every epoch and after every stage; ``results.json`` after every
 evaluation. A run started again with the same command resumes from the newest checkpoint and,
 in deterministic CPU mode, ends with the same results (timings aside) as an uninterrupted run.
+SIGINT / SIGTERM stop a run at the next step boundary with a checkpoint of the epoch so far, which
+the same command resumes (``StopRequest``); a second signal stops at once.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ import os
 import platform
 import random
 import shutil
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -50,7 +55,58 @@ class RunFolderError(RuntimeError):
 
 
 class NonFiniteLossError(FloatingPointError):
-    """A loss term became NaN or inf; the message names the step, stage, task and term."""
+    """A loss term or the gradient became NaN or inf; the message names the step, stage, task and term."""
+
+
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM stopped the run at a step boundary, after a checkpoint the same command resumes."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
+
+
+class _StopAtStep(Exception):
+    """Raised inside an epoch at a step boundary once a stop was requested; carries the epoch so far."""
+
+    def __init__(self, partial: dict):
+        self.partial = partial
+
+
+class StopRequest:
+    """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once.
+
+    Installed only in the main thread (signal handlers cannot be set elsewhere); the previous
+    handlers come back on exit.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:  # asked twice: stop now (what was written last stays intact)
+            self.__exit__()
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(
+            f"{signal.Signals(signum).name}: stopping at the next step boundary after a checkpoint; "
+            "send it again to stop at once",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 # ----------------------------------------------------------------------------------- small helpers
@@ -213,6 +269,7 @@ class Trainer:
         )
         self._check_init_states()
         self._prepare_out(force)
+        self.stop = StopRequest()
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -444,16 +501,32 @@ class Trainer:
         for windows in self.stream.epoch(self.cfg.train.max_steps_per_epoch):
             yield self.augmenter(to_policy_batch(dataset.gather(windows), self.device))
 
-    def train_epoch(self, optimizer, schedule: TaskSchedule, epoch: int) -> dict[str, float]:
+    def train_epoch(
+        self,
+        optimizer,
+        schedule: TaskSchedule,
+        epoch: int,
+        partial: dict | None = None,
+        stoppable: bool = False,
+    ) -> dict[str, float]:
+        """One pass over the stage's batches; mean loss terms.
+
+        ``partial`` (what an interrupted epoch left in its checkpoint) resumes the epoch: the same
+        batch order, its first steps already done. With ``stoppable``, a requested stop ends the
+        epoch at the next step boundary by raising ``_StopAtStep`` with that state.
+        """
         cfg, ctx, policy = self.cfg, self.ctx, self.policy
         dataset = self.stage_dataset(ctx.stage)
         self.stream.n_windows = len(dataset)
         self._train_mode()
-        sums: dict[str, float] = {}
-        n_steps = 0
+        if partial is not None:
+            self.stream.load_state_dict(partial["stream"])
+        stream_before = self.stream.state_dict()
+        sums: dict[str, float] = dict(partial["sums"]) if partial else {}
+        n_steps = first_step = partial["steps"] if partial else 0
         timings = self.results["timings"]
         epoch_start = time.perf_counter()
-        for windows in self.stream.epoch(cfg.train.max_steps_per_epoch):
+        for windows in self.stream.epoch(cfg.train.max_steps_per_epoch)[first_step:]:
             data_start = time.perf_counter()
             batch = to_policy_batch(self.method.extend_batch(dataset.gather(windows), ctx), self.device)
             augment_start = time.perf_counter()
@@ -466,23 +539,24 @@ class Trainer:
                 terms.update(self.method.loss_terms(batch, output, ctx))
             for name, value in terms.items():
                 if not torch.isfinite(value).all():
-                    raise NonFiniteLossError(
-                        f"loss term {name!r} is {value.item()} at step {ctx.step} (stage {ctx.stage}, "
-                        f"task(s) {[self.task_order[p] for p in self.stages[ctx.stage]]}, epoch {epoch}); "
-                        f"the last checkpoint and results.json in {self.out} are intact"
-                    )
+                    raise NonFiniteLossError(f"loss term {name!r} is {value.item()} {self._where(epoch)}")
             total = sum(terms.values())
             first_of_stage = epoch == 1 and n_steps == 0
             if self.audit.due(ctx.step, first_of_stage):
                 self.audit.measure(terms, first_of_stage)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
-            # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks)
-            if cfg.train.grad_clip or self.audit.enabled:
-                clip = cfg.train.grad_clip or math.inf  # inf: measure the norm, clip nothing
-                total_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
-                if self.audit.enabled:
-                    self.audit.clipping(total_norm, clip)
+            # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks);
+            # with no clipping the norm is still taken, to stop before a non-finite step
+            clip = cfg.train.grad_clip or math.inf
+            total_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
+            if self.audit.enabled:
+                self.audit.clipping(total_norm, clip)
+            if not torch.isfinite(total_norm):
+                losses = ", ".join(f"{name} {float(value.detach()):.4g}" for name, value in terms.items())
+                raise NonFiniteLossError(
+                    f"the gradient norm is {total_norm.item()} {self._where(epoch)}; loss terms {losses}"
+                )
             self.method.after_backward(ctx)
             optimizer.step()
             schedule.after_optimizer_step()
@@ -492,9 +566,31 @@ class Trainer:
             sums["total"] = sums.get("total", 0.0) + float(total.detach())
             n_steps += 1
             ctx.step += 1
+            if stoppable and self.stop.signum is not None:
+                break
         timings["train_s"] += time.perf_counter() - epoch_start
-        timings["steps"] += n_steps
+        timings["steps"] += n_steps - first_step
+        if stoppable and self.stop.signum is not None:
+            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": sums, "stream": stream_before})
         return {name: value / max(n_steps, 1) for name, value in sums.items()}
+
+    def _where(self, epoch: int) -> str:
+        """Where a fault happened, for its message; what is on disk is still the last checkpoint's."""
+        ctx = self.ctx
+        return (
+            f"at step {ctx.step} (stage {ctx.stage}, task(s) "
+            f"{[self.task_order[p] for p in self.stages[ctx.stage]]}, epoch {epoch}); "
+            f"the last checkpoint and results.json in {self.out} are intact"
+        )
+
+    def _stop_if_requested(self, where: str) -> None:
+        """After a checkpoint: end the run if SIGINT / SIGTERM asked for it."""
+        if self.stop.signum is not None:
+            raise TrainingInterrupted(
+                f"stopped by {signal.Signals(self.stop.signum).name} {where} (step {self.ctx.step}), "
+                f"checkpoint written; the same command resumes the run in {self.out}",
+                self.stop.signum,
+            )
 
     def _train_mode(self) -> None:
         self.policy.train()
@@ -592,7 +688,7 @@ class Trainer:
     # -- the run ----------------------------------------------------------------------------
     def run(self) -> dict:
         """Hold ``out`` (``RunLockError`` at once if another process does), learn, release it."""
-        with RunLock(self.out):
+        with RunLock(self.out), self.stop:
             return self._run()
 
     def _run(self) -> dict:
@@ -611,6 +707,8 @@ class Trainer:
                 self.ctx.stage = stage
                 resume = state if (state and state["progress"]["stage"] == stage) else None
                 self._run_stage(stage, progress if resume else None, resume)
+                if stage + 1 < len(self.stages):
+                    self._stop_if_requested(f"after stage {stage}")
                 state, progress = None, {"stage": stage + 1, "epoch": -1, "best_score": -1.0, "best_epoch": 0}
             self.results["metrics"] = self._metrics()
             self.results["status"] = "complete"
@@ -636,16 +734,23 @@ class Trainer:
             first_epoch = 1
             progress = {"stage": stage, "epoch": 0, "best_score": best_score, "best_epoch": 0}
             self._checkpoint(progress, optimizer, schedule, best_state)
+            self._stop_if_requested(f"after the epoch-0 evaluation of stage {stage}")
         else:
             optimizer.load_state_dict(state["optimizer"])
             schedule.load_state_dict(state["scheduler"])
             best_state = {k: v.to(self.device) for k, v in state["best_policy"].items()}
             best_score, best_epoch = progress["best_score"], progress["best_epoch"]
             first_epoch = progress["epoch"] + 1
+        partial = progress.pop("partial", None)  # an epoch a signal interrupted
         losses = self.results["losses"].setdefault(str(stage), {})
         epochs = range(first_epoch, n_epochs + 1)
         for epoch in self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}"):
-            means = self.train_epoch(optimizer, schedule, epoch)
+            try:
+                means = self.train_epoch(optimizer, schedule, epoch, partial, stoppable=True)
+            except _StopAtStep as stop:
+                self._checkpoint({**progress, "partial": stop.partial}, optimizer, schedule, best_state)
+                self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
+            partial = None
             for name, value in means.items():
                 losses.setdefault(name, []).append(value)
                 self.logger.scalar(f"loss/{name}", value, epoch, stage)
@@ -658,6 +763,7 @@ class Trainer:
             schedule.after_epoch()
             progress = {"stage": stage, "epoch": epoch, "best_score": best_score, "best_epoch": best_epoch}
             self._checkpoint(progress, optimizer, schedule, best_state)
+            self._stop_if_requested(f"after epoch {epoch} of stage {stage}")
         self._end_stage(stage, best_state, best_epoch)
         self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
 
