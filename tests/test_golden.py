@@ -1,0 +1,61 @@
+"""Golden artifacts: fixed runs whose results must not change while the code is reshaped (issue 23).
+
+Each case is a deterministic CPU run; its results.json, less what depends on the machine or the
+clock (timings, versions, the demo folder), is compared with the file in tests/golden/ exactly.
+A change of behaviour made on purpose rewrites them, said so in its commit:
+
+    SPREAD_RECORD_GOLDEN=1 .venv/bin/python -m pytest tests/test_golden.py
+"""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from spread.algos import method_names
+from spread.training import run_training
+
+torch.set_num_threads(1)
+GOLDEN = Path(__file__).parent / "golden"
+DETERMINISTIC = ["train.deterministic=true", "device.device=cpu", "device.num_threads=1"]
+# `quick`'s model, data and distillation over two short stages, so the teacher and replay act
+QUICK_SHORT = [
+    "protocol.n_tasks=2", "train.n_epochs=2", "train.first_stage_epochs=2", "train.max_steps_per_epoch=6",
+    "train.warmup_steps=3", "eval.n_episodes=2", "eval.n_envs=0", "eval.heldout_episodes=1",
+    "eval.max_steps=30", "eval.every=1", "data.n_demos=4",
+]  # fmt: skip
+CASES = {f"smoke_{algo}": (algo, "smoke", []) for algo in method_names()}
+CASES["quick_spread"] = ("spread", "quick", QUICK_SHORT)
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("demos")
+
+
+def comparable(results: dict) -> dict:
+    """What must not change: everything but the clock, the versions and where the demos were."""
+    out = {k: v for k, v in results.items() if k not in ("timings", "versions")}
+    out["config"] = {**out["config"], "data": {**out["config"]["data"], "demo_dir": None}}
+    return json.loads(json.dumps(out))  # tuples -> lists, as read back from the file
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_results_equal_the_golden_artifact(case, demo_dir, tmp_path):
+    algo, preset, overrides = CASES[case]
+    results = run_training(
+        "tabletop_object", algo, 0, tmp_path / case, preset,
+        [f"data.demo_dir={demo_dir / preset}", *DETERMINISTIC, *overrides],
+    )  # fmt: skip
+    path = GOLDEN / f"{case}.json"
+    if os.environ.get("SPREAD_RECORD_GOLDEN") == "1":
+        GOLDEN.mkdir(exist_ok=True)
+        path.write_text(json.dumps(comparable(results), indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"recorded {path.name}")
+    assert path.is_file(), f"no golden artifact {path}; record it with SPREAD_RECORD_GOLDEN=1"
+    golden = json.loads(path.read_text())
+    got = comparable(results)
+    differing = sorted(k for k in set(golden) | set(got) if golden.get(k) != got.get(k))
+    assert not differing, f"{case}: results differ from the golden artifact in {differing}"
