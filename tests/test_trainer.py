@@ -363,5 +363,5 @@ def test_first_stage_epochs_train_the_fresh_policy_longer(tmp_path, demo_dir):
 def test_long_preset_is_quick_over_the_whole_stream():
     quick, long = (resolve_config("tabletop_spatial", "spread", 0, preset) for preset in ("quick", "long"))
     assert long.protocol.n_tasks == 0 and quick.protocol.n_tasks == 3
-    assert (long.algo.n_memories, long.train.first_stage_epochs, long.train.n_epochs) == (500, 25, 10)
+    assert (long.algo.n_memories, long.train.first_stage_epochs, long.train.n_epochs) == (500, 25, 5)
     assert (long.policy.size, long.data.image_size, long.train.lr) == (quick.policy.size, 32, quick.train.lr)

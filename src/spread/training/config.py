@@ -215,7 +215,7 @@ def _make_long(cfg: RunConfig) -> None:
     # a first task from scratch needs ~20 passes (0.85 at 20-25 on tabletop_spatial), a later one
     # starts from a trained policy and reached 0.85-0.9 after 5 (diag21): the CPU budget goes there
     cfg.train.first_stage_epochs = 25
-    cfg.train.n_epochs = 10
+    cfg.train.n_epochs = 5
 
 
 def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunConfig:
