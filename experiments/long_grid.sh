@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Issue 22's 10-task grid: Sequential, ER, M2Distill and SPREAD on the three tabletop suites with
+# the `long` preset, as two `spread sweep` workers side by side (one thread each), each finished
+# run archived into ARCHIVE as it finishes, resumable on a fresh machine from that archive.
+#
+# Usage: [SEEDS="0 1 2"] [DISTILL="k=v ..."] experiments/long_grid.sh [OUT] [ARCHIVE]
+#   OUT      run folders (default runs/grid22)
+#   ARCHIVE  results.json of finished runs, kept in the repository (default docs/results/grid22)
+#   SEEDS    default 0: the issue's budget (12 CPU-hours) fits one seed of the 12 runs
+# DISTILL: the distillation settings M2Distill and SPREAD share (the same rule for both, so the
+# comparison is fair), chosen by the diagnostics of docs/results/diag23; default below.
+# Cost, measured in docs/training.md ("The 10-task grid"). Rerun the same command to resume:
+# finished runs (here or in ARCHIVE) are skipped, an interrupted one resumes from its checkpoint.
+set -euo pipefail
+
+OUT="${1:-runs/grid22}"
+ARCHIVE="${2:-docs/results/grid22}"
+read -r -a SEEDS <<< "${SEEDS:-0}"
+DISTILL="${DISTILL:-algo.distill_on=replay}"
+HERE="$(cd "$(dirname "$0")" && pwd)"
+export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+SUITES=(tabletop_spatial tabletop_object tabletop_goal)
+
+mkdir -p "$OUT" "$ARCHIVE"
+[ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"   # a fresh machine: skip what is archived
+
+common=(--benchmarks "${SUITES[@]}" --seeds "${SEEDS[@]}" --preset long --out "$OUT"
+        --override device.num_threads=1 --backend sequential --no-report)
+spread sweep "${common[@]}" --algos spread --variant "$DISTILL" > "$OUT/worker_spread.log" 2>&1 &
+a=$!
+spread sweep "${common[@]}" --algos er > "$OUT/worker_er.log" 2>&1 &
+b=$!
+archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null || true; }
+while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
+  sleep 300
+  archive
+done
+wait $a $b || true
+# second pass: the other two methods, once the first two are done
+spread sweep "${common[@]}" --algos m2distill --variant "$DISTILL" > "$OUT/worker_m2distill.log" 2>&1 &
+a=$!
+spread sweep "${common[@]}" --algos sequential > "$OUT/worker_sequential.log" 2>&1 &
+b=$!
+while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
+  sleep 300
+  archive
+done
+wait $a $b || true
+archive
+spread report "$ARCHIVE" --out "$OUT/report"
