@@ -435,7 +435,18 @@ def test_policy_runner_seed_makes_actions_independent_of_batching(pool, torch):
 
 
 def test_policy_runner_errors(torch):
+    import numpy as np
+
     from spread.evaluation import PolicyRunner
+
+    runner = PolicyRunner(RecordingPolicy(), torch.zeros(4), seq_len=2)
+    frame = {
+        key: np.zeros((4, 4, 3), np.uint8) if "rgb" in key else np.zeros(3, np.float32)
+        for key in runner.obs_keys
+    }
+    frame["joint_states"] = np.array([0.0, np.nan, 0.0], np.float32)
+    with pytest.raises(ValueError, match="observation 'joint_states' holds NaN"):
+        runner.make_batch([[frame]])
 
     with pytest.raises(ValueError, match="seq_len"):
         PolicyRunner(RecordingPolicy(), torch.zeros(4), seq_len=0)

@@ -57,5 +57,14 @@ def test_results_equal_the_golden_artifact(case, demo_dir, tmp_path):
     assert path.is_file(), f"no golden artifact {path}; record it with SPREAD_RECORD_GOLDEN=1"
     golden = json.loads(path.read_text())
     got = comparable(results)
-    differing = sorted(k for k in set(golden) | set(got) if golden.get(k) != got.get(k))
+    differing = sorted(k for k in set(golden) | set(got) if k != "config" and golden.get(k) != got.get(k))
     assert not differing, f"{case}: results differ from the golden artifact in {differing}"
+    # a key added to the config since is fine (its default is what ran before); a changed one is not
+    changed = [
+        f"{section}.{key}" if isinstance(values, dict) else section
+        for section, values in golden["config"].items()
+        for key in (values if isinstance(values, dict) else [None])
+        if (got["config"][section].get(key) if key else got["config"].get(section))
+        != (values[key] if key else values)
+    ]
+    assert not changed, f"{case}: config values differ from the golden artifact: {changed}"

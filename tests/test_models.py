@@ -221,16 +221,32 @@ def _nan(x):
         (_set("eye_in_hand_rgb", lambda x: x[..., :8, :8]), "eye_in_hand_rgb"),
         (_set("agentview_rgb", lambda x: x[:, :, 0]), "agentview_rgb"),
         (_set("task_emb", lambda x: x[:, :3]), "task_emb"),
-        (_set("gripper_states", _nan), "gripper_states"),
-        (_set("agentview_rgb", _nan), "agentview_rgb"),
         (_set("agentview_rgb", lambda x: (x * 255).to(torch.uint8)), "agentview_rgb"),
-        (_set("eye_in_hand_rgb", lambda x: x * 255), "eye_in_hand_rgb"),
         (_set("task_emb", lambda x: x.numpy()), "task_emb"),
     ],
 )
 def test_bad_batch_errors_name_the_key(policy, corrupt, key):
     with pytest.raises(PolicyBatchError, match=key):
         policy(corrupt(make_batch(policy.config)))
+    with pytest.raises(PolicyBatchError, match=key):
+        policy.check_batch(corrupt(make_batch(policy.config)))
+
+
+@pytest.mark.parametrize(
+    "corrupt, key",
+    [
+        (_set("gripper_states", _nan), "gripper_states"),
+        (_set("agentview_rgb", _nan), "agentview_rgb"),
+        (_set("eye_in_hand_rgb", lambda x: x * 255), "eye_in_hand_rgb"),
+    ],
+)
+def test_bad_values_are_named_by_check_batch_not_read_by_forward(policy, corrupt, key):
+    """Values are checked where data enters; forward reads none (each would be a GPU sync)."""
+    batch = corrupt(make_batch(policy.config))
+    with pytest.raises(PolicyBatchError, match=key):
+        policy.check_batch(batch)
+    policy(batch)  # shapes are right: no error, whatever the values
+    policy.check_batch(make_batch(policy.config))
 
 
 def test_batch_must_be_a_mapping(policy):

@@ -14,14 +14,17 @@ Conventions (see ``docs/losses_and_metrics.md`` for the derivations):
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 
 import torch
 from torch import Tensor
 from torch.distributions import Distribution
 
 __all__ = [
+    "trusted_inputs",
     "latents_to_matrix",
     "subspace_projector",
     "subspace_distillation",
@@ -41,7 +44,23 @@ _REDUCTIONS = ("sum", "mean")
 # ----------------------------------------------------------------------------------------------------------
 
 
+_TRUSTED = contextvars.ContextVar("spread_losses_trusted", default=False)
+
+
+@contextlib.contextmanager
+def trusted_inputs() -> Iterator[None]:
+    """Within: the losses skip their NaN / inf checks of the inputs (a host-device sync each on a
+    GPU). For a caller that checks the losses it gets itself, as the trainer's training step does."""
+    token = _TRUSTED.set(True)
+    try:
+        yield
+    finally:
+        _TRUSTED.reset(token)
+
+
 def _check_finite(x: Tensor, name: str) -> None:
+    if _TRUSTED.get():
+        return
     if not torch.isfinite(x).all():
         n_bad = int((~torch.isfinite(x)).sum())
         raise ValueError(

@@ -352,8 +352,8 @@ class PackNet(Part):
     def after_backward(self, ctx: TrainContext) -> None:
         owner = ctx.stage + 1
         for name, module in self._masked_modules(ctx.policy):
-            if module.weight.grad is not None:
-                module.weight.grad[self.masks[name] != owner] = 0
+            if module.weight.grad is not None:  # masked_fill_, not mask indexing: no device read
+                module.weight.grad.masked_fill_(self.masks[name] != owner, 0)
         for _, param in self._fixed_params(ctx.policy):
             if param.grad is not None:
                 param.grad.zero_()
@@ -363,7 +363,7 @@ class PackNet(Part):
         owner = ctx.stage + 1
         for name, module in self._masked_modules(ctx.policy):
             keep = self.masks[name] != owner
-            module.weight[keep] = self._frozen[f"{name}.weight"][keep]
+            module.weight.copy_(torch.where(keep, self._frozen[f"{name}.weight"], module.weight))
         for name, param in self._fixed_params(ctx.policy):
             param.copy_(self._frozen[name])
 

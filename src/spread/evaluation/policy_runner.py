@@ -154,6 +154,9 @@ class PolicyRunner:
                 # (N, L, H, W, 3) uint8 -> (N, L, 3, H, W) float in [0, 1]
                 array = array.to(self.device).permute(0, 1, 4, 2, 3).float().div_(255.0)
             else:
+                # the policy's forward does not read values (a GPU sync); the env's are checked here
+                if not torch.isfinite(array).all():
+                    raise ValueError(f"observation {key!r} holds NaN or infinite values")
                 array = array.to(self.device, torch.float32)
             batch[key] = array
         batch["task_emb"] = self.text_embedding.expand(len(histories), -1)

@@ -78,7 +78,9 @@ def gmm(means: torch.Tensor, scales: torch.Tensor, logits: torch.Tensor) -> D.Mi
     """The head's distribution from its (..., K, A) means and scales and (..., K) mode logits."""
     # Parameters are valid by construction (scale >= min_std), so skip torch's per-call checks.
     components = D.Independent(D.Normal(loc=means, scale=scales, validate_args=False), 1)
-    return D.MixtureSameFamily(D.Categorical(logits=logits, validate_args=False), components)
+    return D.MixtureSameFamily(
+        D.Categorical(logits=logits, validate_args=False), components, validate_args=False
+    )
 
 
 def slice_gmm(dist: D.MixtureSameFamily, index) -> D.MixtureSameFamily:

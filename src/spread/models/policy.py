@@ -250,8 +250,29 @@ class ResNetTPolicy(nn.Module):
         self.head = GMMHead(c.embed_dim, c.action_dim, c.gmm_modes, c.gmm_hidden, c.gmm_layers, c.gmm_min_std)
 
     # -- validation ---------------------------------------------------------------------------
-    def validate_batch(self, batch: Mapping[str, torch.Tensor]) -> tuple[int, int]:
-        """Check keys, shapes, dtypes and values; return ``(N, L)``. Raises PolicyBatchError."""
+    def check_batch(self, batch: Mapping[str, torch.Tensor]) -> tuple[int, int]:
+        """Check a batch's keys, shapes, dtypes and values; return ``(N, L)``. Raises PolicyBatchError.
+
+        ``forward`` checks everything but the values, which would cost a host-device
+        synchronisation per tensor on a GPU: values are checked where data enters (demo loading,
+        the environment's observations). Call this on a batch you build yourself.
+        """
+        n, length = self._check_layout(batch)
+        for key in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "task_emb"):
+            # One pass for both checks: aminmax propagates NaN and exposes infinities.
+            lo, hi = (float(v) for v in torch.aminmax(batch[key]))
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise PolicyBatchError(f"batch[{key!r}] contains NaN or infinite values")
+            # A wide margin lets augmentation overshoot slightly; 0-255 pixels are caught.
+            if key.endswith("_rgb") and (lo < -0.5 or hi > 1.5):
+                raise PolicyBatchError(
+                    f"batch[{key!r}] must hold pixels in [0, 1] (got range [{lo:.3g}, {hi:.3g}]); "
+                    "divide uint8 images by 255"
+                )
+        return n, length
+
+    def _check_layout(self, batch: Mapping[str, torch.Tensor]) -> tuple[int, int]:
+        """Keys, types, dtypes and shapes (no values: nothing here reads the device); ``(N, L)``."""
         c = self.config
         if not isinstance(batch, Mapping):
             raise PolicyBatchError(f"policy batch must be a dict of tensors, got {type(batch).__name__}")
@@ -296,22 +317,12 @@ class ResNetTPolicy(nn.Module):
                     else "(N, L, D)"
                 )
                 raise PolicyBatchError(f"batch[{key!r}] must have shape {shape} {layout}, got {got}")
-            # One pass for both checks: aminmax propagates NaN and exposes infinities.
-            lo, hi = (float(v) for v in torch.aminmax(batch[key]))
-            if not (math.isfinite(lo) and math.isfinite(hi)):
-                raise PolicyBatchError(f"batch[{key!r}] contains NaN or infinite values")
-            # A wide margin lets augmentation overshoot slightly; 0-255 pixels are caught.
-            if key.endswith("_rgb") and (lo < -0.5 or hi > 1.5):
-                raise PolicyBatchError(
-                    f"batch[{key!r}] must hold pixels in [0, 1] (got range [{lo:.3g}, {hi:.3g}]); "
-                    "divide uint8 images by 255"
-                )
         return n, length
 
     # -- forward ------------------------------------------------------------------------------
     def encode_tokens(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Per-modality tokens ``(N, L, D)`` before the temporal transformer (what SPREAD distils)."""
-        n, length = self.validate_batch(batch)
+        n, length = self._check_layout(batch)
         task_emb = batch["task_emb"]
         condition = task_emb.repeat_interleave(length, dim=0)  # one row per image, (N*L, E)
         tokens = {}

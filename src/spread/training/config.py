@@ -150,6 +150,10 @@ class DeviceConfig:
     amp: str = "auto"  # "auto" (bf16 on CUDA) | "bf16" | "off"
     compile: bool = False
     num_threads: int = 0  # torch CPU threads; 0 = torch's default
+    # read the loss sums and the NaN / inf guard back from the device every N steps (a host sync
+    # each time) and at every epoch's end; 0 = auto: every step on the CPU (where reading costs
+    # nothing, and a fault stops before its step), every 50 on a GPU
+    sync_every: int = 0
 
 
 @dataclass
@@ -481,6 +485,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("protocol.task_order", cfg.protocol.task_order),
         ("protocol.n_tasks", cfg.protocol.n_tasks),
         ("device.num_threads", cfg.device.num_threads),
+        ("device.sync_every", cfg.device.sync_every),
     ):
         _check_range(key, value, 0)
     for key, value in (

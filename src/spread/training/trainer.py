@@ -31,6 +31,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
+from spread.losses import trusted_inputs
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
@@ -71,6 +73,41 @@ class _StopAtStep(Exception):
 
     def __init__(self, partial: dict):
         self.partial = partial
+
+
+class FiniteGuard:
+    """Watches loss terms and the gradient norm for NaN / inf on the device, read back on request.
+
+    ``watch`` adds a few device ops per step and reads nothing; ``raise_if_bad`` reads one flag
+    and raises ``NonFiniteLossError`` naming the first bad step's term (or the gradient norm,
+    with every term's value then).
+    """
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.bad = torch.zeros((), dtype=torch.bool, device=device)
+        self.step = torch.full((), -1, dtype=torch.long, device=device)
+        self.values: torch.Tensor | None = None
+        self.names: list[str] = []
+
+    def watch(self, step: int, terms: dict[str, torch.Tensor], grad_norm: torch.Tensor) -> None:
+        values = torch.stack([*(v.detach().float().reshape(()) for v in terms.values()), grad_norm.float()])
+        if self.values is None or list(terms) != self.names:
+            self.names, self.values = list(terms), torch.zeros_like(values)
+        new = ~torch.isfinite(values).all() & ~self.bad
+        self.values = torch.where(new, values, self.values)
+        self.step = torch.where(new, torch.tensor(step, device=self.device), self.step)
+        self.bad = self.bad | new
+
+    def raise_if_bad(self, where: Callable[[int], str]) -> None:
+        if not bool(self.bad):
+            return
+        values, step = self.values.tolist(), int(self.step)
+        for name, value in zip(self.names, values):
+            if not math.isfinite(value):
+                raise NonFiniteLossError(f"loss term {name!r} is {value} {where(step)}")
+        losses = ", ".join(f"{name} {value:.4g}" for name, value in zip(self.names, values))
+        raise NonFiniteLossError(f"the gradient norm is {values[-1]} {where(step)}; loss terms {losses}")
 
 
 class StopRequest:
@@ -515,15 +552,19 @@ class Trainer:
         batch order, its first steps already done. With ``stoppable``, a requested stop ends the
         epoch at the next step boundary by raising ``_StopAtStep`` with that state.
         """
-        cfg, ctx, policy = self.cfg, self.ctx, self.policy
+        cfg, ctx = self.cfg, self.ctx
         dataset = self.stage_dataset(ctx.stage)
         self.stream.n_windows = len(dataset)
         self._train_mode()
         if partial is not None:
             self.stream.load_state_dict(partial["stream"])
         stream_before = self.stream.state_dict()
-        sums: dict[str, float] = dict(partial["sums"]) if partial else {}
+        # loss sums stay on the device (float64, as Python's float sums were) until read back
+        sums = {name: torch.tensor(value, dtype=torch.float64, device=self.device)
+                for name, value in (partial["sums"] if partial else {}).items()}  # fmt: skip
         n_steps = first_step = partial["steps"] if partial else 0
+        sync_every = self.sync_every()
+        guard = FiniteGuard(self.device)
         timings = self.results["timings"]
         epoch_start = time.perf_counter()
         for windows in self.stream.epoch(cfg.train.max_steps_per_epoch)[first_step:]:
@@ -533,52 +574,77 @@ class Trainer:
             timings["data_wait_s"] += augment_start - data_start
             batch = self.augmenter(batch)
             timings["augment_s"] += time.perf_counter() - augment_start
-            with autocast_context(cfg, self.device):
-                output = self.forward(batch)
-                terms = {"bc": -output.dist.log_prob(batch["actions"]).mean()}
-                terms.update(self.method.loss_terms(batch, output, ctx))
-            for name, value in terms.items():
-                if not torch.isfinite(value).all():
-                    raise NonFiniteLossError(f"loss term {name!r} is {value.item()} {self._where(epoch)}")
-            total = sum(terms.values())
             first_of_stage = epoch == 1 and n_steps == 0
-            if self.audit.due(ctx.step, first_of_stage):
-                self.audit.measure(terms, first_of_stage)
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks);
-            # with no clipping the norm is still taken, to stop before a non-finite step
-            clip = cfg.train.grad_clip or math.inf
-            total_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
-            if self.audit.enabled:
-                self.audit.clipping(total_norm, clip)
-            if not torch.isfinite(total_norm):
-                losses = ", ".join(f"{name} {float(value.detach()):.4g}" for name, value in terms.items())
-                raise NonFiniteLossError(
-                    f"the gradient norm is {total_norm.item()} {self._where(epoch)}; loss terms {losses}"
-                )
-            self.method.after_backward(ctx)
-            optimizer.step()
-            schedule.after_optimizer_step()
-            self.method.after_step(ctx)
-            for name, value in terms.items():
-                sums[name] = sums.get(name, 0.0) + float(value.detach())
-            sums["total"] = sums.get("total", 0.0) + float(total.detach())
+            terms, total = self.train_step(
+                batch, optimizer, schedule, guard, sync_every == 1, epoch, first_of_stage
+            )
+            for name, value in {**terms, "total": total}.items():
+                sums[name] = sums[name] + value.double() if name in sums else value.double()
             n_steps += 1
             ctx.step += 1
+            if sync_every > 1 and n_steps % sync_every == 0:
+                guard.raise_if_bad(lambda step: self._where(epoch, step))
             if stoppable and self.stop.signum is not None:
                 break
+        guard.raise_if_bad(lambda step: self._where(epoch, step))
+        means = {name: float(value) / max(n_steps, 1) for name, value in sums.items()}
         timings["train_s"] += time.perf_counter() - epoch_start
         timings["steps"] += n_steps - first_step
         if stoppable and self.stop.signum is not None:
-            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": sums, "stream": stream_before})
-        return {name: value / max(n_steps, 1) for name, value in sums.items()}
+            plain = {name: float(value) for name, value in sums.items()}
+            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": plain, "stream": stream_before})
+        return means
 
-    def _where(self, epoch: int) -> str:
+    def train_step(
+        self,
+        batch: dict,
+        optimizer,
+        schedule: TaskSchedule,
+        guard: FiniteGuard,
+        check: bool,
+        epoch: int,
+        first_of_stage: bool = False,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One optimizer step on a policy-ready batch: the loss terms (detached) and their total.
+
+        Nothing here reads a value back from the device unless ``check`` (or the audit) asks:
+        the guard records a non-finite term or gradient norm, and with ``check`` raises before
+        the optimizer step; otherwise the caller reads it at its next sync point.
+        """
+        cfg, ctx = self.cfg, self.ctx
+        with autocast_context(cfg, self.device), trusted_inputs():
+            output = self.forward(batch)
+            terms = {"bc": -output.dist.log_prob(batch["actions"]).mean()}
+            terms.update(self.method.loss_terms(batch, output, ctx))
+        total = sum(terms.values())
+        if self.audit.due(ctx.step, first_of_stage):
+            self.audit.measure(terms, first_of_stage)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks);
+        # with no clipping the norm is still taken, for the guard
+        clip = cfg.train.grad_clip or math.inf
+        total_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), clip)
+        if self.audit.enabled:
+            self.audit.clipping(total_norm, clip)
+        guard.watch(ctx.step, terms, total_norm)
+        if check:
+            guard.raise_if_bad(lambda step: self._where(epoch, step))
+        self.method.after_backward(ctx)
+        optimizer.step()
+        schedule.after_optimizer_step()
+        self.method.after_step(ctx)
+        return {name: value.detach() for name, value in terms.items()}, total.detach()
+
+    def sync_every(self) -> int:
+        """How often the loop reads back from the device (``device.sync_every``, 0 = by device)."""
+        return self.cfg.device.sync_every or (1 if self.device.type == "cpu" else 50)
+
+    def _where(self, epoch: int, step: int) -> str:
         """Where a fault happened, for its message; what is on disk is still the last checkpoint's."""
         ctx = self.ctx
         return (
-            f"at step {ctx.step} (stage {ctx.stage}, task(s) "
+            f"at step {step} (stage {ctx.stage}, task(s) "
             f"{[self.task_order[p] for p in self.stages[ctx.stage]]}, epoch {epoch}); "
             f"the last checkpoint and results.json in {self.out} are intact"
         )
