@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("spread.training.cli", "learn a task stream with one method and write OUT/results.json"),
     "demos": ("spread.data.demos", "record scripted demonstrations into LIBERO-format HDF5 files"),
     "report": ("spread.report.cli", "tables and figures like the paper's from run folders"),
+    "eval": ("spread.evaluation.cli", "evaluate a saved policy on any benchmark and write OUT/eval.json"),
     "sweep": ("spread.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in sequence"),
     "smoke": ("spread.smoke", "a few-second check that the installation works"),
 }

@@ -1,0 +1,502 @@
+"""`spread eval POLICY`: evaluate a saved policy on any benchmark and write OUT/eval.json.
+
+    spread eval runs/er0 --benchmark tabletop_object --init-states heldout --workers 4 --videos
+
+POLICY is a run folder (its last saved policy) or one of its ``policies/stage_<k>`` folders. The
+episodes are the trainer's (``spread.evaluation.evaluate``: LIBERO's budget, settle steps and
+success rule; worker processes stepped in lockstep), and so are the task embedding (the run's
+text encoder and ``policy.text_norm``), the image size and, for a task of the run's stream, the
+seed: on the official init states, a task's rate is the run's success-matrix entry for that stage.
+docs/data_and_evaluation.md ("spread eval") describes the options and eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+SCHEMA_VERSION = 1
+# derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
+OTHER_TASK_STREAM = 3
+
+
+class EvalError(ValueError):
+    """A policy, run folder or request `spread eval` cannot evaluate; the message says why."""
+
+
+class PolicyMismatchError(EvalError):
+    """The policy's inputs do not fit the benchmark: observation shapes or language-embedding size."""
+
+
+class EvalWarning(UserWarning):
+    """A filmed replay whose outcome differs from the evaluated episode's."""
+
+
+def parse_ids(text: str) -> list[int]:
+    """``"3"``, ``"0-9"`` (inclusive) or ``"0,2,5-7"`` -> sorted distinct non-negative integers."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        first, _, last = part.strip().partition("-")
+        try:
+            lo, hi = int(first), int(last or first)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected N, N-M or a comma list of them") from None
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: {part.strip()!r} is not a range N-M with 0 <= N <= M"
+            )
+        ids.update(range(lo, hi + 1))
+    return sorted(ids)
+
+
+def _init_states_arg(text: str) -> str | list[int]:
+    return text if text in ("official", "heldout") else parse_ids(text)
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("policy", type=Path, metavar="POLICY", help="a run folder or its policies/stage_<k>")
+    parser.add_argument("--benchmark", help="benchmark to evaluate on (default: the run's)")
+    parser.add_argument(
+        "--tasks",
+        type=parse_ids,
+        help="benchmark task indices, e.g. 0-9 or 0,3 (default: the tasks the run had learnt by that "
+        "stage on its benchmark, every task on another)",
+    )
+    parser.add_argument(
+        "--init-states",
+        type=_init_states_arg,
+        default="official",
+        metavar="official|heldout|N-M",
+        help="official: the run's test states (0..episodes-1); heldout: states neither its tests nor its "
+        "model selection used (the last ones); N-M: these ids",
+    )
+    parser.add_argument(
+        "--episodes", type=_positive, help="episodes per task (default: the run's eval.n_episodes)"
+    )
+    parser.add_argument(
+        "--workers", type=int, help="env worker processes (default: the run's eval.n_envs; 0 = in process)"
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=_positive,
+        help="policy steps per episode (default: the run's eval.max_steps on its benchmark, else the "
+        "benchmark's horizon)",
+    )
+    parser.add_argument("--videos", action="store_true", help="one mp4 per task of a success and a failure")
+    parser.add_argument("--device", default="cpu", help="torch device of the policy: cpu, cuda, auto")
+    parser.add_argument("--out", type=Path, help="folder for eval.json (default: RUN/eval/<benchmark>_...)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+# ----------------------------------------------------------------------------------- the saved policy
+
+
+@dataclass
+class SavedPolicy:
+    folder: Path  # policies/stage_<k>
+    run_dir: Path
+    stage: int
+
+
+NEEDS_RUN = (
+    "the task embedding must be computed as the policy's training run did, from the run's config.json "
+    "(policy.text_encoder, policy.text_norm); give a run folder or its policies/stage_<k>"
+)
+
+
+def locate_policy(path: Path) -> SavedPolicy:
+    """The policy folder, run folder and stage POLICY names (a run folder: its last saved stage)."""
+    from spread.training.checkpoint import saved_policy_stages, stage_policy_dir
+
+    path = Path(path)
+    if not path.is_dir():
+        raise EvalError(f"{path}: no such folder; POLICY is a run folder or its policies/stage_<k>")
+    if (path / "model.safetensors").is_file():
+        run_dir, stage = path.parent.parent, path.name.removeprefix("stage_")
+        if path.parent.name != "policies" or not stage.isdigit() or not (run_dir / "config.json").is_file():
+            raise EvalError(f"{path}: no run config found next to this policy; {NEEDS_RUN}")
+        return SavedPolicy(path, run_dir, int(stage))
+    stages = saved_policy_stages(path)
+    if not stages:
+        raise EvalError(f"{path} holds no saved policy (policies/stage_<k>/model.safetensors)")
+    if not (path / "config.json").is_file():
+        raise EvalError(f"{path}/config.json is missing; {NEEDS_RUN}")
+    return SavedPolicy(stage_policy_dir(path, stages[-1]), path, stages[-1])
+
+
+def _read_results(run_dir: Path) -> dict:
+    path = run_dir / "results.json"
+    try:
+        results = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise EvalError(f"{path}: unreadable ({exc}); the run's task stream is read from it") from None
+    missing = [key for key in ("task_order", "stages", "success_matrix") if key not in results]
+    if missing:
+        raise EvalError(f"{path} lacks {missing}: not a run's results.json")
+    return results
+
+
+# ----------------------------------------------------------------------------------- what to evaluate
+
+
+def heldout_init_ids(cfg, bench, task: int, n: int) -> list[int]:
+    """The last ``n`` init states that neither the run's tests nor its model selection started from."""
+    from spread.training.trainer import eval_init_ids
+
+    used = set(eval_init_ids(cfg, bench, task, selection=False))
+    used |= set(eval_init_ids(cfg, bench, task, selection=True))
+    free = [i for i in range(len(bench.init_states(task))) if i not in used]
+    if n > len(free):
+        raise EvalError(
+            f"{bench.name} task {task} has {len(free)} init states its run neither tested nor selected on "
+            f"(of {len(bench.init_states(task))}); ask for --episodes {len(free)} or fewer"
+        )
+    return free[-n:]
+
+
+def init_ids_for(cfg, bench, task: int, mode, n: int) -> list[int]:
+    """The init-state ids of ``--init-states mode`` for ``task``: official, heldout or explicit ids."""
+    from spread.training.trainer import eval_init_ids
+
+    if mode == "heldout":
+        return heldout_init_ids(cfg, bench, task, n)
+    if mode == "official":
+        wanted = copy.deepcopy(cfg)
+        wanted.eval.n_episodes = n  # the trainer's test states, as many as asked
+        ids = eval_init_ids(wanted, bench, task, selection=False)
+    else:
+        ids = list(mode)
+    n_init = len(bench.init_states(task))
+    if max(ids) >= n_init:
+        raise EvalError(
+            f"{bench.name} task {task} has init states 0..{n_init - 1}; asked for up to {max(ids)}"
+        )
+    return ids
+
+
+def task_seed(run_seed: int, stage: int, position: int | None, task: int) -> int:
+    """The trainer's success-matrix seed for a task of the run's stream; a stream of its own otherwise."""
+    from spread.training.trainer import derived_seed, matrix_eval_seed
+
+    if position is not None:
+        return matrix_eval_seed(run_seed, position, stage)
+    return derived_seed(run_seed, task, OTHER_TASK_STREAM, stage)
+
+
+def embeddings_for(cfg, bench, tasks: list[int], run_order: list[int] | None) -> dict:
+    """task -> the policy's ``task_emb``, as the run computed it (``trainer.task_embeddings``).
+
+    The run's own stream is embedded in one call, as the trainer does, so the vectors are the
+    trainer's to the bit (an encoder's batch can round differently from single sentences).
+    """
+    from spread.training.trainer import task_embeddings
+
+    out = {}
+    if run_order:
+        out = dict(zip(run_order, task_embeddings(cfg, bench, run_order)))
+    others = [k for k in tasks if k not in out]
+    if others:
+        out.update(zip(others, task_embeddings(cfg, bench, others)))
+    return {k: out[k] for k in tasks}
+
+
+def _shape(shape: tuple) -> str:
+    return "x".join(str(d) for d in shape)
+
+
+def check_fits(policy_config, bench, task: int, image_size: int, text_dim: int, cfg, keep_env=False) -> None:
+    """Raise ``PolicyMismatchError`` naming every input of the policy the benchmark gives another shape.
+
+    ``keep_env``: leave the env in ``evaluate``'s in-process cache, for an evaluation without
+    workers to start on (a LIBERO env takes seconds to build).
+    """
+    from spread.evaluation.rollout import _local_env
+
+    size = policy_config.image_size
+    wanted = {
+        "agentview_rgb": (size, size, 3),
+        "eye_in_hand_rgb": (size, size, 3),
+        "joint_states": (policy_config.joint_dim,),
+        "gripper_states": (policy_config.gripper_dim,),
+    }
+    env, cached = (
+        _local_env(bench, task, image_size, {})
+        if keep_env
+        else (bench.make_env(task, image_size=image_size), False)
+    )
+    try:
+        spaces = {key: tuple(space.shape) for key, space in env.observation_space.spaces.items()}
+    finally:
+        if not cached:
+            env.close()
+    diffs = [f"it has no {key} observation" for key in wanted if key not in spaces]
+    differing: dict[tuple, list[str]] = {}  # (there, wanted) -> keys, so both cameras read as one
+    for key, shape in wanted.items():
+        if key in spaces and spaces[key] != shape:
+            differing.setdefault((spaces[key], shape), []).append(key)
+    for (there, shape), keys in differing.items():
+        where = f" at the run's data.image_size={image_size}" if keys[0].endswith("_rgb") else ""
+        verb = "are" if len(keys) > 1 else "is"
+        diffs.append(f"{' and '.join(keys)} {verb} {_shape(there)}{where}, the policy takes {_shape(shape)}")
+    if text_dim != policy_config.text_dim:
+        diffs.append(
+            f"the language embedding ({cfg.policy.text_encoder}) has {text_dim} values, the policy takes "
+            f"{policy_config.text_dim}"
+        )
+    if diffs:
+        raise PolicyMismatchError(
+            f"the policy (trained on {cfg.benchmark}) does not fit {bench.name}: {'; '.join(diffs)}"
+        )
+
+
+# ----------------------------------------------------------------------------------- rollouts
+
+
+class _CountEpisodes:
+    """A ``policy_fn`` that ticks ``bar`` when an episode leaves the lockstep batch (it has ended)."""
+
+    def __init__(self, runner, bar):
+        self.runner, self.bar = runner, bar
+        self.running: set[int] = set()
+
+    def reset(self) -> None:
+        self.runner.reset()
+        self.running = set()
+
+    def __call__(self, obs_batch: dict):
+        now = {int(e) for e in obs_batch["episode"]}
+        self.bar.update(len(self.running - now))
+        self.running = now
+        return self.runner(obs_batch)
+
+
+def _rollouts(runner, bench, task: int, ids: list[int], seed: int, settings: dict, **kwargs):
+    """``evaluate`` as the trainer calls it (its seed also set as torch's, as the trainer does)."""
+    import torch
+
+    from spread.evaluation import evaluate
+
+    torch.manual_seed(seed)
+    return evaluate(runner, bench, task, ids, seed=seed, **settings, **kwargs)
+
+
+def _film(runner, bench, task: int, result, seed: int, settings: dict, folder: Path, out: Path) -> list:
+    """Replay one success and one failure with their frames (the same episodes: per-episode seeds)."""
+    from spread.evaluation import save_video
+
+    picks = []
+    for wanted in (True, False):
+        episode = next((e for e, s in enumerate(result.successes) if s == wanted), None)
+        if episode is not None:
+            picks.append((wanted, result.init_state_ids[episode]))
+    if not picks:
+        return []
+    ids = [init_id for _, init_id in picks]
+    workers = min(settings["n_workers"], len(ids))
+    replay = _rollouts(
+        runner, bench, task, ids, seed, {**settings, "n_workers": workers}, video_episodes=range(len(ids))
+    )
+    films = []
+    for episode, (wanted, init_id) in enumerate(picks):
+        outcome = "success" if replay.successes[episode] else "failure"
+        if replay.successes[episode] != wanted:  # a batched forward pass can round differently
+            warnings.warn(
+                f"task {task}, init state {init_id}: the filmed replay ended in {outcome}, the evaluated "
+                "episode did not",
+                EvalWarning,
+                stacklevel=2,
+            )
+        path = save_video(replay.videos[episode], folder / f"task{task}_{outcome}_init{init_id}.mp4")
+        films.append({"outcome": outcome, "init_state": init_id, "file": str(path.relative_to(out))})
+    return films
+
+
+# ----------------------------------------------------------------------------------- the command
+
+
+@dataclass
+class Plan:
+    """What one `spread eval` evaluates, decided before any env or policy is built."""
+
+    saved: SavedPolicy
+    cfg: Any  # the run's RunConfig
+    results: dict  # the run's results.json
+    bench: Any
+    tasks: list[int]
+    init_ids: dict[int, list[int]]
+    positions: dict[int, int | None]  # task -> its position in the run's stream (None: not in it)
+    label: str  # official | heldout | ids<N>-<M>
+    max_steps: int
+    n_workers: int
+
+
+def plan_evaluation(args: argparse.Namespace) -> Plan:
+    from spread.algos import build_method
+    from spread.benchmarks import BENCHMARK_NAMES, get_benchmark
+    from spread.training.trainer import load_run_config
+
+    saved = locate_policy(args.policy)
+    cfg = load_run_config(saved.run_dir)
+    results = _read_results(saved.run_dir)
+    if build_method(cfg.algo).adapts_policy_per_task:
+        raise EvalError(
+            f"{cfg.algo.name} evaluates each task with its own version of the policy (PackNet: a weight "
+            "mask), which the saved policy does not hold"
+        )
+    name = args.benchmark or cfg.benchmark
+    if name not in BENCHMARK_NAMES:
+        raise EvalError(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARK_NAMES)}")
+    bench = get_benchmark(name)
+    own = name == cfg.benchmark
+    order, stages = list(results["task_order"]), results["stages"]
+    if saved.stage >= len(stages):
+        raise EvalError(f"{saved.folder}: the run has stages 0..{len(stages) - 1}")
+    learnt = [order[p] for stage in stages[: saved.stage + 1] for p in stage]
+    tasks = args.tasks if args.tasks is not None else (learnt if own else list(range(bench.n_tasks)))
+    bad = [k for k in tasks if k >= bench.n_tasks]
+    if bad:
+        raise EvalError(f"{name} has tasks 0..{bench.n_tasks - 1}; --tasks asked for {bad}")
+    explicit = isinstance(args.init_states, list)
+    if explicit and args.episodes is not None:
+        raise EvalError("--episodes goes with --init-states official or heldout; N-M names the states itself")
+    n_episodes = args.episodes or cfg.eval.n_episodes
+    return Plan(
+        saved=saved,
+        cfg=cfg,
+        results=results,
+        bench=bench,
+        tasks=tasks,
+        init_ids={k: init_ids_for(cfg, bench, k, args.init_states, n_episodes) for k in tasks},
+        positions={k: order.index(k) if own and k in order else None for k in tasks},
+        label=f"ids{min(args.init_states)}-{max(args.init_states)}" if explicit else args.init_states,
+        max_steps=args.max_steps or (cfg.eval.max_steps if own else 0) or bench.max_steps,
+        n_workers=cfg.eval.n_envs if args.workers is None else max(0, args.workers),
+    )
+
+
+def matrix_success(plan: Plan, task: int) -> float | None:
+    """The run's success-matrix entry for this very evaluation (same states, seed, horizon), if any."""
+    from spread.training.trainer import eval_init_ids
+
+    cfg, bench, position = plan.cfg, plan.bench, plan.positions[task]
+    row = plan.results["stages"][plan.saved.stage][-1]  # the row this stage's policy filled last
+    if position is None or position > row or plan.init_ids[task] != eval_init_ids(cfg, bench, task, False):
+        return None
+    if plan.max_steps != (cfg.eval.max_steps or bench.max_steps):
+        return None
+    return plan.results["success_matrix"][row][position]
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from spread.evaluation import PolicyRunner, close_shared_pool
+    from spread.training.checkpoint import atomic_write_json, load_policy
+    from spread.training.trainer import resolve_device, versions
+
+    started = time.perf_counter()
+    plan = plan_evaluation(args)
+    cfg, bench, saved = plan.cfg, plan.bench, plan.saved
+    own_order = plan.results["task_order"] if bench.name == cfg.benchmark else None
+    embeddings = embeddings_for(cfg, bench, plan.tasks, own_order)
+    device_cfg = copy.deepcopy(cfg)
+    device_cfg.device.device = args.device
+    device = resolve_device(device_cfg)
+    policy = load_policy(saved.folder, device)
+    text_dim = int(embeddings[plan.tasks[0]].shape[-1])
+    try:
+        check_fits(
+            policy.config,
+            bench,
+            plan.tasks[0],
+            cfg.data.image_size,
+            text_dim,
+            cfg,
+            keep_env=plan.n_workers == 0,
+        )
+        out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
+        out.mkdir(parents=True, exist_ok=True)
+        settings = {
+            "n_workers": plan.n_workers,
+            "image_size": cfg.data.image_size,
+            "max_steps": plan.max_steps,
+        }
+        record = {
+            "schema_version": SCHEMA_VERSION,
+            "status": "running",
+            "benchmark": bench.name,
+            "policy": str(saved.folder.resolve()),
+            "run_dir": str(saved.run_dir.resolve()),
+            "run_benchmark": cfg.benchmark,
+            "algo": cfg.algo.name,
+            "run_seed": cfg.seed,
+            "stage": saved.stage,
+            "init_states": plan.label,
+            "max_steps": plan.max_steps,
+            "settle_steps": int(bench.settle_steps),
+            "image_size": cfg.data.image_size,
+            "workers": plan.n_workers,
+            "device": str(device),
+            "text_encoder": cfg.policy.text_encoder,
+            "text_norm": cfg.policy.text_norm,
+            "policy_config": policy.config.to_dict(),
+            "run_config": cfg.to_dict(),
+            "tasks": [],
+            "success_rate": None,
+            "versions": versions(),
+        }
+        for task in plan.tasks:
+            ids, position = plan.init_ids[task], plan.positions[task]
+            seed = task_seed(cfg.seed, saved.stage, position, task)
+            runner = PolicyRunner(policy, embeddings[task], policy.config.seq_len, device, seed=seed)
+            language = bench.task(task).language
+            bar = tqdm(total=len(ids), desc=f"task {task}", unit="ep", leave=False, disable=args.no_progress)
+            with bar:
+                result = _rollouts(_CountEpisodes(runner, bar), bench, task, ids, seed, settings)
+                bar.update(bar.total - bar.n)
+            entry = {
+                "index": task,
+                "name": bench.task(task).name,
+                "language": language,
+                "position": position,
+                "seed": seed,
+                "init_state_ids": ids,
+                "successes": [bool(s) for s in result.successes],
+                "lengths": [int(n) for n in result.lengths],
+                "success_rate": result.success_rate,
+                "matrix_success": matrix_success(plan, task),
+                "wall_s": round(result.wall_s, 3),
+            }
+            if args.videos:
+                entry["videos"] = _film(runner, bench, task, result, seed, settings, out / "videos", out)
+            record["tasks"].append(entry)
+            atomic_write_json(out / "eval.json", record)  # a task at a time: an interrupted run keeps them
+            if not args.no_progress:
+                done = f"{sum(result.successes)}/{len(ids)} in {result.wall_s:.0f} s"
+                tqdm.write(f"  task {task} ({language!r}): {done}", file=sys.stderr)
+    finally:
+        close_shared_pool()  # the workers, and the in-process env check_fits may have left
+    record["status"] = "complete"
+    record["success_rate"] = float(np.mean([t["success_rate"] for t in record["tasks"]]))
+    record["wall_s"] = round(time.perf_counter() - started, 3)
+    atomic_write_json(out / "eval.json", record)
+    print(
+        f"{cfg.algo.name} stage {saved.stage} on {bench.name} ({plan.label} init states): success "
+        f"{record['success_rate']:.3f} over {len(plan.tasks)} task(s) -> {out / 'eval.json'}"
+    )
+    return 0

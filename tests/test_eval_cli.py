@@ -1,0 +1,292 @@
+"""`spread eval`: a saved policy re-evaluated as its trainer did, held-out states, refusals, videos."""
+
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import spread.evaluation
+from spread.cli import main
+from spread.evaluation.cli import heldout_init_ids
+from spread.training.checkpoint import save_policy, stage_policy_dir
+from spread.training.trainer import load_run_config, matrix_eval_seed, run_training
+
+torch.set_num_threads(1)
+BENCH = "tabletop_object"
+TOP_KEYS = {
+    "schema_version", "status", "benchmark", "policy", "run_dir", "run_benchmark", "algo", "run_seed",
+    "stage", "init_states", "max_steps", "settle_steps", "image_size", "workers", "device", "text_encoder",
+    "text_norm", "policy_config", "run_config", "tasks", "success_rate", "versions", "wall_s",
+}  # fmt: skip
+TASK_KEYS = {
+    "index", "name", "language", "position", "seed", "init_state_ids", "successes", "lengths",
+    "success_rate", "matrix_success", "wall_s",
+}  # fmt: skip
+
+
+class EvaluateSpy:
+    """Wraps ``spread.evaluation.evaluate``: records each call's task, init states, seed, outcomes and a
+    digest of every action the policy took, so two evaluations can be compared episode for episode."""
+
+    def __init__(self, real):
+        self.real, self.calls = real, []
+
+    def __call__(self, policy_fn, bench, task_index, init_state_ids=None, *args, seed=0, **kwargs):
+        digest = hashlib.sha256()
+
+        class Tap:
+            def reset(self):
+                getattr(policy_fn, "reset", lambda: None)()
+
+            def __call__(self, batch):
+                actions = policy_fn(batch)
+                digest.update(np.asarray(actions, dtype=np.float32).tobytes())
+                return actions
+
+        result = self.real(Tap(), bench, task_index, init_state_ids, *args, seed=seed, **kwargs)
+        self.calls.append(
+            {"task": task_index, "ids": result.init_state_ids, "seed": seed, "digest": digest.hexdigest(),
+             "successes": result.successes, "lengths": result.lengths}
+        )  # fmt: skip
+        return result
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """An ER smoke run (suite-standardized embeddings, so the command must standardize as it did)."""
+    root = tmp_path_factory.mktemp("eval")
+    run_dir = root / "run"
+    spy = EvaluateSpy(spread.evaluation.evaluate)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(spread.evaluation, "evaluate", spy)
+        results = run_training(
+            BENCH, "er", 0, run_dir, "smoke", [f"data.demo_dir={root / 'demos'}", "policy.text_norm=suite"]
+        )
+    return run_dir, results, spy.calls
+
+
+@pytest.fixture
+def spy(monkeypatch):
+    spy = EvaluateSpy(spread.evaluation.evaluate)
+    monkeypatch.setattr(spread.evaluation, "evaluate", spy)
+    return spy
+
+
+def eval_json(out) -> dict:
+    return json.loads((out / "eval.json").read_text())
+
+
+def same_episodes(call: dict, trainer_calls: list[dict]) -> bool:
+    matches = [c for c in trainer_calls if (c["task"], c["seed"]) == (call["task"], call["seed"])]
+    return len(matches) == 1 and matches[0] == call
+
+
+def test_run_folder_replays_the_success_matrix_row(trained, spy, tmp_path, capsys):
+    run_dir, results, trainer_calls = trained
+    out = tmp_path / "eval"
+    assert main(["eval", str(run_dir), "--benchmark", BENCH, "--out", str(out)]) == 0
+    record = eval_json(out)
+    assert TOP_KEYS <= set(record) and record["status"] == "complete"
+    last = len(results["stages"]) - 1
+    assert record["stage"] == last and record["policy"] == str(stage_policy_dir(run_dir, last).resolve())
+    saved_config = json.loads((stage_policy_dir(run_dir, last) / "config.json").read_text())
+    assert record["policy_config"] == saved_config and record["run_config"] == results["config"]
+    assert record["versions"]["spread"] == spread.__version__ and record["text_norm"] == "suite"
+    assert [t["index"] for t in record["tasks"]] == results["task_order"]
+    cfg = load_run_config(run_dir)
+    for position, (task, call) in enumerate(zip(record["tasks"], spy.calls)):
+        assert TASK_KEYS <= set(task) and task["position"] == position
+        assert task["language"] == results["tasks"][position]["language"]
+        assert task["seed"] == matrix_eval_seed(cfg.seed, position, last)
+        assert task["init_state_ids"] == list(range(cfg.eval.n_episodes))  # the official test states
+        assert task["successes"] == call["successes"] and task["lengths"] == call["lengths"]
+        assert task["success_rate"] == task["matrix_success"] == results["success_matrix"][last][position]
+        # the trainer's own evaluation, action for action (same policy, embedding, states and seeds)
+        assert same_episodes(call, trainer_calls)
+    err = capsys.readouterr().err
+    assert "task 0 (" in err  # a line (and a bar) per task
+
+
+def test_stage_folder_and_a_task_subset(trained, spy, tmp_path):
+    run_dir, results, trainer_calls = trained
+    for stage, task in ((0, 0), (1, 1)):
+        out = tmp_path / f"stage{stage}"
+        policy = stage_policy_dir(run_dir, stage)
+        assert main(["eval", str(policy), "--tasks", str(task), "--out", str(out), "--no-progress"]) == 0
+        (entry,) = eval_json(out)["tasks"]
+        assert eval_json(out)["stage"] == stage and entry["index"] == task
+        assert entry["success_rate"] == results["success_matrix"][stage][task]
+        # one task alone is still embedded over the whole suite (policy.text_norm=suite), as in training
+        assert same_episodes(spy.calls[-1], trainer_calls)
+
+
+def test_heldout_states_are_never_official_nor_selection_ones(trained, tmp_path):
+    run_dir, _, _ = trained
+    out = tmp_path / "heldout"
+    assert main(["eval", str(run_dir), "--init-states", "heldout", "--out", str(out), "--no-progress"]) == 0
+    cfg = load_run_config(run_dir)
+    n_init = 50
+    for task in eval_json(out)["tasks"]:
+        ids = task["init_state_ids"]
+        assert len(ids) == cfg.eval.n_episodes and not set(ids) & set(range(cfg.eval.n_episodes))
+        assert ids == list(range(n_init - len(ids), n_init))  # the same ones on every call
+        assert task["matrix_success"] is None
+    from spread.benchmarks import get_benchmark
+
+    bench = get_benchmark(BENCH)
+    cfg.eval.model_selection = "heldout"  # a run that selected on the last states: those are used too
+    assert heldout_init_ids(cfg, bench, 0, 3) == [46, 47, 48]
+    assert not set(heldout_init_ids(cfg, bench, 0, 3)) & {49, *range(cfg.eval.n_episodes)}
+
+
+def test_explicit_ids_and_bad_requests(trained, tmp_path, capsys):
+    run_dir, _, _ = trained
+    out = tmp_path / "ids"
+    assert main(["eval", str(run_dir), "--init-states", "5-7", "--tasks", "1", "--out", str(out),
+                 "--no-progress", "--max-steps", "3"]) == 0  # fmt: skip
+    (entry,) = eval_json(out)["tasks"]
+    assert entry["init_state_ids"] == [5, 6, 7] and entry["lengths"] == [3, 3, 3]
+    capsys.readouterr()
+    for args, words in (
+        (["--init-states", "heldout", "--episodes", "49"], "ask for --episodes 48 or fewer"),
+        (["--init-states", "0-1", "--episodes", "2"], "--episodes goes with"),
+        (["--init-states", "40-60"], "init states 0..49"),
+        (["--tasks", "12"], "tasks 0..9"),
+        (["--benchmark", "tabletop_nope"], "unknown benchmark"),
+    ):
+        assert main(["eval", str(run_dir), "--out", str(tmp_path / "bad"), *args]) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("spread eval: error: ") and words in err[0], err
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit) as exit_:
+        main(["eval", str(run_dir), "--init-states", "7-5"])
+    assert exit_.value.code == 2
+
+
+def fabricated_run(run_dir, root, **changes):
+    """A copy of ``run_dir``'s records with a fresh policy whose PolicyConfig differs by ``changes``."""
+    from spread.models import PolicyConfig, ResNetTPolicy
+
+    fake = root / "fake"
+    fake.mkdir()
+    for name in ("config.json", "results.json"):
+        shutil.copy(run_dir / name, fake / name)
+    config = json.loads((stage_policy_dir(run_dir, 1) / "config.json").read_text())
+    save_policy(stage_policy_dir(fake, 1), ResNetTPolicy(PolicyConfig.from_dict({**config, **changes})))
+    return fake
+
+
+@pytest.mark.parametrize(
+    "changes, named",
+    [
+        ({"joint_dim": 7}, "joint_states is 4, the policy takes 7"),
+        ({"image_size": 48}, "agentview_rgb and eye_in_hand_rgb are 32x32x3 at the run's data.image_size=32, "
+                             "the policy takes 48x48x3"),
+        ({"text_dim": 768}, "the language embedding (minilm) has 384 values, the policy takes 768"),
+    ],
+)  # fmt: skip
+def test_a_policy_that_does_not_fit_is_refused_in_one_line(trained, tmp_path, capsys, changes, named):
+    fake = fabricated_run(trained[0], tmp_path, **changes)
+    assert main(["eval", str(fake), "--out", str(tmp_path / "out")]) == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "Loading weights" not in line]
+    assert err == [f"spread eval: error: the policy (trained on {BENCH}) does not fit {BENCH}: {named}"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_without_its_run_config_a_policy_is_refused(trained, tmp_path, capsys):
+    run_dir, _, _ = trained
+    bare = tmp_path / "bare"
+    shutil.copytree(stage_policy_dir(run_dir, 1), bare)
+    no_config = tmp_path / "run_copy"
+    shutil.copytree(run_dir / "policies", no_config / "policies")
+    for path in (bare, no_config, stage_policy_dir(no_config, 1)):
+        assert main(["eval", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "config.json" in err[0] and "policy.text_norm" in err[0], err
+    packnet = tmp_path / "packnet"
+    shutil.copytree(run_dir, packnet, ignore=shutil.ignore_patterns("checkpoints"))
+    config = json.loads((packnet / "config.json").read_text())
+    config["algo"]["name"] = "packnet"
+    (packnet / "config.json").write_text(json.dumps(config))
+    assert main(["eval", str(packnet)]) == 2
+    assert "PackNet: a weight mask" in capsys.readouterr().err
+
+
+def test_videos_of_a_success_and_a_failure(trained, tmp_path, monkeypatch):
+    """The env is made to succeed from init state 0 at its 3rd step only, so both outcomes occur."""
+    from spread.benchmarks.tabletop.env import TabletopEnv
+
+    reset = TabletopEnv.reset
+
+    def remember_init(self, *, seed=None, options=None):
+        self.test_init = (options or {}).get("init_state")
+        return reset(self, seed=seed, options=options)
+
+    monkeypatch.setattr(TabletopEnv, "reset", remember_init)
+    monkeypatch.setattr(
+        TabletopEnv, "success", lambda self: getattr(self, "test_init", None) == 0 and self._steps >= 3
+    )
+    out = tmp_path / "videos"
+    args = ["--init-states", "0-1", "--tasks", "0", "--max-steps", "5", "--videos", "--no-progress"]
+    assert main(["eval", str(trained[0]), "--out", str(out), "--workers", "0", *args]) == 0
+    (entry,) = eval_json(out)["tasks"]
+    assert entry["successes"] == [True, False] and entry["lengths"] == [3, 5]  # ends at the first success
+    assert entry["videos"] == [
+        {"outcome": "success", "init_state": 0, "file": "videos/task0_success_init0.mp4"},
+        {"outcome": "failure", "init_state": 1, "file": "videos/task0_failure_init1.mp4"},
+    ]
+    for film in entry["videos"]:
+        assert (out / film["file"]).stat().st_size > 0
+
+
+def test_worker_processes_give_the_in_process_episodes(trained, spy, tmp_path):
+    run_dir, _, trainer_calls = trained
+    out = tmp_path / "workers"
+    assert main(["eval", str(run_dir), "--workers", "2", "--out", str(out), "--no-progress"]) == 0
+    record = eval_json(out)
+    assert record["workers"] == 2
+    for task, call in zip(record["tasks"], spy.calls):
+        trainer = next(c for c in trainer_calls if (c["task"], c["seed"]) == (call["task"], call["seed"]))
+        assert task["successes"] == trainer["successes"] and task["lengths"] == trainer["lengths"]
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_a_tabletop_policy_is_refused_on_libero(trained, tmp_path, capsys):
+    pytest.importorskip("libero")
+    assert main(["eval", str(trained[0]), "--benchmark", "libero_object", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == (
+        "spread eval: error: the policy (trained on tabletop_object) does not fit libero_object: "
+        "joint_states is 7, the policy takes 4"
+    )
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_a_libero_policy_runs_on_libero(tmp_path):
+    """An untrained policy of LIBERO's shapes in a fabricated smoke run: the LIBERO path end to end."""
+    pytest.importorskip("libero")
+    from spread.models import ResNetTPolicy
+    from spread.training import resolve_config
+    from spread.training.trainer import build_policy_config
+
+    cfg = resolve_config("libero_object", "er", 0, "smoke", [])
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
+    matrix = [[None, None], [None, None]]
+    (run_dir / "results.json").write_text(json.dumps({"task_order": [0, 1], "stages": [[0], [1]],
+                                                      "success_matrix": matrix}))  # fmt: skip
+    save_policy(stage_policy_dir(run_dir, 0), ResNetTPolicy(build_policy_config(cfg, 7, 2, 384)))
+    out = tmp_path / "eval"
+    args = ["--init-states", "3", "--max-steps", "3", "--videos", "--no-progress", "--out", str(out)]
+    assert main(["eval", str(run_dir), *args]) == 0
+    record = eval_json(out)
+    assert record["benchmark"] == "libero_object" and record["settle_steps"] == 5 and record["max_steps"] == 3
+    (entry,) = record["tasks"]
+    assert entry["index"] == 0 and entry["init_state_ids"] == [3] and entry["lengths"] == [3]
+    assert (out / entry["videos"][0]["file"]).stat().st_size > 0
