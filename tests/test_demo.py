@@ -66,3 +66,24 @@ def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
     assert demo.training_threads() == 1
     monkeypatch.setattr(demo, "busy_cores", lambda: 7.0)
     assert demo.training_threads() == 1  # never fewer than one
+
+
+def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import spread.demo as demo
+    from spread.sweep import RunSpec
+
+    specs = [RunSpec("tabletop_object", a, 0, "quick", demo.DEMO_OVERRIDES["quick"]) for a in demo.DEMO_ALGOS]
+    monkeypatch.setattr(
+        demo, "step_seconds", lambda cfg, batch_size, teacher: 0.001 * batch_size + 0.01 * teacher
+    )
+    estimate = demo.announce_estimate(specs, tmp_path / "no_demos")
+    steps = -(-50 * demo.WINDOWS_PER_DEMO // 32)  # per pass; 2 tasks x 10 passes
+    train = steps * 10 * (3 * 0.032 + 0.032 + 2 * 0.064 + 0.01)  # stage 0 at 32, stage 1 at 32 or 64
+    assert estimate == pytest.approx(demo.OVERHEAD * train + demo.RECORD_S_PER_DEMO * 100)
+    out, err = capsys.readouterr()
+    assert f"about {estimate / 60:.0f} min" in out and "spread 0.07 s" in out and not err
+    monkeypatch.setattr(demo, "step_seconds", lambda cfg, batch_size, teacher: 1.0)
+    demo.announce_estimate(specs, tmp_path / "no_demos")
+    assert "warning: that is more than the 15 minutes" in capsys.readouterr().err

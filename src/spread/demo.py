@@ -26,6 +26,13 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 # for the three methods; an offline probe of this schedule reached 5/10 on tabletop_object task 0
 # (docs/training.md). `smoke` is the seconds-long test setting.
 DEMO_BUDGET_MINUTES = 15
+# For the estimate printed at the start, from the demo measured on the 2-core machine (docs/report.md,
+# "spread demo"): a tabletop_object demonstration gives ~82 training windows at L = 4 (128.5 steps of
+# 32 per pass over 50); augmentation, evaluation, data loading and start-up took 40-57 % on top of the
+# bare training steps this times; the 100 demonstrations took 33 s to record.
+WINDOWS_PER_DEMO = 82
+OVERHEAD = 1.5
+RECORD_S_PER_DEMO = 0.33
 DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
     "quick": (
         "protocol.n_tasks=2",
@@ -93,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
             f"  budget: about {DEMO_BUDGET_MINUTES} minutes on an idle 2-core CPU; finished steps are reused"
         )
     print(f"  torch threads: {threads} (cores left free by other work)")
+    if args.preset == "quick":
+        announce_estimate(specs, Path(data_root))
     try:
         result = run_sweep(
             specs, out / "runs", backend="sequential", force=args.force, report=False, log=_log(start)
@@ -116,6 +125,81 @@ def run(args: argparse.Namespace) -> int:
     print(f"full report (tables, figures): {report.index}")
     print(f"spread demo: done in {(time.perf_counter() - start) / 60:.1f} min")
     return 1 if result.failed else 0
+
+
+def announce_estimate(specs, data_root: Path) -> float:
+    """Print how long the demo should take here (and warn past its budget); return the seconds."""
+    estimate, step_s = estimate_seconds(specs, record=not _demos_exist(data_root))
+    steps = ", ".join(f"{algo} {t:.2f} s" for algo, t in step_s.items())
+    print(f"  estimate on this machine: about {estimate / 60:.0f} min (a training step: {steps})")
+    if estimate > DEMO_BUDGET_MINUTES * 60:
+        print(
+            f"  warning: that is more than the {DEMO_BUDGET_MINUTES} minutes the demo is sized for: "
+            "this machine is slower or busier than the one it was sized on",
+            file=sys.stderr,
+        )
+    return estimate
+
+
+def _demos_exist(root: Path) -> bool:
+    return root.is_dir() and any(root.rglob("*_demo.hdf5"))
+
+
+def step_seconds(cfg, batch_size: int, teacher: bool, repeats: int = 3) -> float:
+    """Seconds of one training step of ``cfg``'s policy at ``batch_size`` (random data, this machine)."""
+    import torch
+
+    from spread.models import ResNetTPolicy
+    from spread.training.trainer import build_policy_config
+
+    config = build_policy_config(cfg, joint_dim=7, gripper_dim=2, text_dim=384)
+    policy = ResNetTPolicy(config)
+    frozen = ResNetTPolicy(config).eval() if teacher else None
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    n, length, size = batch_size, config.seq_len, config.image_size
+    batch = {
+        "agentview_rgb": torch.rand(n, length, 3, size, size),
+        "eye_in_hand_rgb": torch.rand(n, length, 3, size, size),
+        "joint_states": torch.randn(n, length, 7),
+        "gripper_states": torch.randn(n, length, 2),
+        "task_emb": torch.randn(n, 384),
+        "actions": torch.rand(n, length, 7) * 2 - 1,
+    }
+    times = []
+    for _ in range(repeats + 1):  # the first warms up
+        start = time.perf_counter()
+        if frozen is not None:
+            with torch.no_grad():
+                frozen(batch)
+        loss = -policy(batch).dist.log_prob(batch["actions"]).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        times.append(time.perf_counter() - start)
+    return min(times[1:])
+
+
+def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
+    """The demo's wall time here: its schedule's steps times a measured step, plus overheads."""
+    from spread.training import resolve_config
+
+    total, step_s = 0.0, {}
+    for spec in specs:
+        cfg = resolve_config(spec.benchmark, spec.algo, spec.seed, spec.preset, list(spec.overrides))
+        replay = spec.algo != "sequential"
+        first = step_seconds(cfg, cfg.train.batch_size, teacher=False)
+        later = step_seconds(
+            cfg, cfg.train.batch_size + (cfg.algo.replay_batch_size if replay else 0), spec.algo == "spread"
+        )
+        step_s[spec.algo] = later
+        steps_per_pass = -(-cfg.data.n_demos * WINDOWS_PER_DEMO // cfg.train.batch_size)
+        n_tasks = cfg.protocol.n_tasks
+        first_epochs = cfg.train.first_stage_epochs or cfg.train.n_epochs
+        train = steps_per_pass * (first_epochs * first + (n_tasks - 1) * cfg.train.n_epochs * later)
+        total += OVERHEAD * train
+        if record and spec is specs[0]:
+            total += RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks
+    return total, step_s
 
 
 def training_threads() -> int:
