@@ -38,7 +38,6 @@ class TrainContext:
     seed: int = 0
     stage: int = 0  # index of the current stage (a task, or a jointly learned group)
     task_datasets: list = field(default_factory=list)  # per stage so far: its tasks' SequenceDatasets
-    optimizer: torch.optim.Optimizer | None = None
     step: int = 0
     # set by replay each step: where the replayed windows begin in the step's batch (None: no replay)
     replay_start: int | None = None
@@ -82,20 +81,12 @@ class Part:
     def load_state_dict(self, state: dict, ctx: TrainContext) -> None:
         pass
 
-    @property
-    def needs_teacher(self) -> bool:
-        return False
-
 
 @dataclass
 class Method:
     name: str
     parts: list[Part]
     joint_all_tasks: bool = False  # multitask: one stage over every task of the stream
-
-    @property
-    def needs_teacher(self) -> bool:
-        return any(p.needs_teacher for p in self.parts)
 
     @property
     def adapts_policy_per_task(self) -> bool:

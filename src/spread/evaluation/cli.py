@@ -224,7 +224,7 @@ def check_fits(policy_config, bench, task: int, image_size: int, text_dim: int, 
     ``keep_env``: leave the env in ``evaluate``'s in-process cache, for an evaluation without
     workers to start on (a LIBERO env takes seconds to build).
     """
-    from spread.evaluation.rollout import _local_env
+    from spread.evaluation.rollout import local_env
 
     size = policy_config.image_size
     wanted = {
@@ -234,7 +234,7 @@ def check_fits(policy_config, bench, task: int, image_size: int, text_dim: int, 
         "gripper_states": (policy_config.gripper_dim,),
     }
     env, cached = (
-        _local_env(bench, task, image_size, {})
+        local_env(bench, task, image_size, {})
         if keep_env
         else (bench.make_env(task, image_size=image_size), False)
     )

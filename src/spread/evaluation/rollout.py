@@ -259,27 +259,31 @@ def close_shared_pool() -> None:
 atexit.register(close_shared_pool)
 
 
-# The in-process path keeps its last env too (building one can take seconds, e.g. LIBERO's).
-_local_cache: dict[str, tuple] = {}
+class _LastLocalEnv:
+    """The in-process path keeps its last env too (building one can take seconds, e.g. LIBERO's)."""
+
+    key: str | None = None
+    env = None
 
 
-def _local_env(bench, task_index: int, image_size: int, env_kwargs: Mapping) -> tuple:
+def local_env(bench, task_index: int, image_size: int, env_kwargs: Mapping) -> tuple:
     """(env, cached): the cached env for these settings, or a new one (cached if the bench pickles)."""
     try:
         key = _bench_key(pickle.dumps(bench), task_index, image_size, env_kwargs)
     except (pickle.PicklingError, AttributeError, TypeError):
         return _make_env(bench, task_index, image_size, env_kwargs), False  # unkeyable: do not cache
-    if "env" in _local_cache and _local_cache["env"][0] == key:
-        return _local_cache["env"][1], True
+    if _LastLocalEnv.env is not None and _LastLocalEnv.key == key:
+        return _LastLocalEnv.env, True
     _drop_local_env()
-    env = _make_env(bench, task_index, image_size, env_kwargs)
-    _local_cache["env"] = (key, env)
-    return env, True
+    _LastLocalEnv.env = _make_env(bench, task_index, image_size, env_kwargs)
+    _LastLocalEnv.key = key
+    return _LastLocalEnv.env, True
 
 
 def _drop_local_env() -> None:
-    if "env" in _local_cache:
-        _close_env(_local_cache.pop("env")[1])
+    if _LastLocalEnv.env is not None:
+        env, _LastLocalEnv.env, _LastLocalEnv.key = _LastLocalEnv.env, None, None
+        _close_env(env)
 
 
 # ------------------------------------------------------------------ slots: one env each, two backends
@@ -396,10 +400,10 @@ def evaluate(
         text = f"{bench.name} task {task_index} ({task.name})"
         return text if episode is None else f"{text}, init state {init_ids[episode]} (episode {episode})"
 
-    local_env, cached = None, False
+    in_process, cached = None, False
     if n_workers == 0:
-        local_env, cached = _local_env(bench, task_index, image_size, env_kwargs)
-        slots: list = [_LocalSlot(local_env)]
+        in_process, cached = local_env(bench, task_index, image_size, env_kwargs)
+        slots: list = [_LocalSlot(in_process)]
     else:
         blob = pickle.dumps(bench)
         key = _bench_key(blob, task_index, image_size, env_kwargs)
@@ -462,18 +466,18 @@ def evaluate(
                     successes[episode] = success
                     running[i] = None
     except BaseException as exc:
-        if local_env is not None and cached:
+        if in_process is not None and cached:
             _drop_local_env()  # an env that failed (or was interrupted) mid-episode is not reused
             cached = False
-        if not isinstance(exc, Exception) and local_env is None:
+        if not isinstance(exc, Exception) and in_process is None:
             # interrupted (Ctrl-C) while commands may be in flight: answers could be left in the
             # pipes, so these workers cannot be trusted by the next call
             for slot in slots:
                 slot.worker.kill()
         raise
     finally:
-        if local_env is not None and not cached:
-            _close_env(local_env)
+        if in_process is not None and not cached:
+            _close_env(in_process)
     return EvalResult(
         task_index=task_index,
         init_state_ids=init_ids,
