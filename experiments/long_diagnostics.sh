@@ -3,8 +3,10 @@
 # calibration: (b) the gradient audit on every run, (c) the teacher mode and the feature weight of
 # SPREAD against ER, on tabletop_spatial seeds 0 and 1; (e) the subspace rank; (f) ER's memory,
 # plus Multitask as the upper bound. (a), the teacher floor, is
-# `python experiments/probe_policy.py RUN 0 --teacher-floor 20` on any run's stage-0 policy.
-# (d), distillation on the replayed windows only, needs a switch the trainer does not have yet.
+# `python experiments/probe_policy.py RUN 0 --teacher-floor 20` on any run's stage-0 policy;
+# (d) distillation on the replayed windows only (`algo.distill_on=replay`) against the whole batch.
+# Done so far (seed 0; docs/findings.md): default, train_stats, lambda_image=0.0001 (diag21-22),
+# lambda_text=0 and distill_on=replay (diag23, to task 1).
 #
 # Usage: experiments/long_diagnostics.sh [OUT] [extra `spread sweep` flags, e.g. --backend ray]
 # Idempotent: rerun the same command to resume. Record the demos first (two recorders of one
@@ -27,6 +29,7 @@ spread sweep "${common[@]}" --algos spread --no-report \
   --variant 'algo.teacher_mode=train_stats' \
   --variant 'algo.lambda_image=0.001 algo.lambda_text=0.001 algo.lambda_extra=0.001' \
   --variant 'algo.teacher_mode=train_stats algo.lambda_image=0.001 algo.lambda_text=0.001 algo.lambda_extra=0.001' \
+  --variant 'algo.distill_on=replay' --variant 'algo.lambda_text=0' \
   "$@"
 # (e) rank at one lambda (quick's features are 64-d: 16 / 48 / full beside quick's 24)
 spread sweep "${common[@]}" --algos spread --no-report \
