@@ -74,7 +74,8 @@ import torch
 
 from spread.algos import build_method
 from spread.benchmarks import get_benchmark
-from spread.evaluation import PolicyRunner, evaluate
+from spread.evaluation import PolicyRunner
+from spread.evaluation.policy_runner import evaluate_seeded
 from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
 from spread.training.trainer import (
     Trainer,
@@ -130,14 +131,12 @@ def main() -> None:
     per_episode = results.get("eval_action_draws") == "per_episode"
 
     def success(scene: int, instruction: int, seed: int, init_ids=None, n_workers: int = 0) -> float:
-        torch.manual_seed(seed)
         runner = PolicyRunner(
             policy, embeddings[instruction], cfg.data.seq_len, seed=seed if per_episode else None
         )
-        result = evaluate(
-            runner, bench, order[scene],
-            range(args.episodes) if init_ids is None else init_ids, n_workers=n_workers,
-            image_size=cfg.data.image_size, max_steps=cfg.eval.max_steps or None, seed=seed,
+        result = evaluate_seeded(
+            runner, bench, order[scene], range(args.episodes) if init_ids is None else init_ids, seed,
+            n_workers=n_workers, image_size=cfg.data.image_size, max_steps=cfg.eval.max_steps or None,
         )  # fmt: skip
         return result.success_rate
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import spread.evaluation
+import spread.evaluation.rollout
 from spread.cli import main
 from spread.evaluation.cli import heldout_init_ids
 from spread.training.checkpoint import save_policy, stage_policy_dir
@@ -28,8 +29,8 @@ TASK_KEYS = {
 
 
 class EvaluateSpy:
-    """Wraps ``spread.evaluation.evaluate``: records each call's task, init states, seed, outcomes and a
-    digest of every action the policy took, so two evaluations can be compared episode for episode."""
+    """Wraps ``spread.evaluation.rollout.evaluate``: records each call's task, init states, seed,
+    outcomes and a digest of every action the policy took, so two evaluations compare episode by episode."""
 
     def __init__(self, real):
         self.real, self.calls = real, []
@@ -59,9 +60,9 @@ def trained(tmp_path_factory):
     """An ER smoke run (suite-standardized embeddings, so the command must standardize as it did)."""
     root = tmp_path_factory.mktemp("eval")
     run_dir = root / "run"
-    spy = EvaluateSpy(spread.evaluation.evaluate)
+    spy = EvaluateSpy(spread.evaluation.rollout.evaluate)
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(spread.evaluation, "evaluate", spy)
+        patch.setattr(spread.evaluation.rollout, "evaluate", spy)
         results = run_training(
             BENCH, "er", 0, run_dir, "smoke", [f"data.demo_dir={root / 'demos'}", "policy.text_norm=suite"]
         )
@@ -70,8 +71,8 @@ def trained(tmp_path_factory):
 
 @pytest.fixture
 def spy(monkeypatch):
-    spy = EvaluateSpy(spread.evaluation.evaluate)
-    monkeypatch.setattr(spread.evaluation, "evaluate", spy)
+    spy = EvaluateSpy(spread.evaluation.rollout.evaluate)
+    monkeypatch.setattr(spread.evaluation.rollout, "evaluate", spy)
     return spy
 
 

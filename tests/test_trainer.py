@@ -201,7 +201,7 @@ def test_cli_reports_config_errors_without_a_traceback(tmp_path, capsys):
 
 def test_trainer_evaluates_with_the_seeds_and_init_states_a_replay_uses(tmp_path, demo_dir, monkeypatch):
     """experiments/probe_policy.py --reproduce replays evaluations from these helpers: they must agree."""
-    import spread.evaluation as evaluation
+    import spread.evaluation.rollout as evaluation
     from spread.benchmarks import get_benchmark
     from spread.training.trainer import eval_init_ids, matrix_eval_seed, selection_eval_seed
 

@@ -284,19 +284,10 @@ class _CountEpisodes:
         return self.runner(obs_batch)
 
 
-def _rollouts(runner, bench, task: int, ids: list[int], seed: int, settings: dict, **kwargs):
-    """``evaluate`` as the trainer calls it (its seed also set as torch's, as the trainer does)."""
-    import torch
-
-    from spread.evaluation import evaluate
-
-    torch.manual_seed(seed)
-    return evaluate(runner, bench, task, ids, seed=seed, **settings, **kwargs)
-
-
 def _film(runner, bench, task: int, result, seed: int, settings: dict, folder: Path, out: Path) -> list:
     """Replay one success and one failure with their frames (the same episodes: per-episode seeds)."""
     from spread.evaluation import save_video
+    from spread.evaluation.policy_runner import evaluate_seeded
 
     picks = []
     for wanted in (True, False):
@@ -307,8 +298,8 @@ def _film(runner, bench, task: int, result, seed: int, settings: dict, folder: P
         return []
     ids = [init_id for _, init_id in picks]
     workers = min(settings["n_workers"], len(ids))
-    replay = _rollouts(
-        runner, bench, task, ids, seed, {**settings, "n_workers": workers}, video_episodes=range(len(ids))
+    replay = evaluate_seeded(
+        runner, bench, task, ids, seed, **{**settings, "n_workers": workers}, video_episodes=range(len(ids))
     )
     films = []
     for episode, (wanted, init_id) in enumerate(picks):
@@ -406,6 +397,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from spread.evaluation import PolicyRunner, close_shared_pool
+    from spread.evaluation.policy_runner import evaluate_seeded
     from spread.training.checkpoint import atomic_write_json, load_policy
     from spread.training.trainer import resolve_device, versions
 
@@ -467,7 +459,7 @@ def run(args: argparse.Namespace) -> int:
             language = bench.task(task).language
             bar = tqdm(total=len(ids), desc=f"task {task}", unit="ep", leave=False, disable=args.no_progress)
             with bar:
-                result = _rollouts(_CountEpisodes(runner, bar), bench, task, ids, seed, settings)
+                result = evaluate_seeded(_CountEpisodes(runner, bar), bench, task, ids, seed, **settings)
                 bar.update(bar.total - bar.n)
             entry = {
                 "index": task,

@@ -161,3 +161,19 @@ class PolicyRunner:
             batch[key] = array
         batch["task_emb"] = self.text_embedding.expand(len(histories), -1)
         return batch
+
+
+def evaluate_seeded(
+    policy_fn, bench, task_index: int, init_ids, seed: int, cuda_devices: Sequence[int] = (), **kwargs
+):
+    """``evaluate`` with torch's global seed set to ``seed``, the caller's RNG state restored after.
+
+    The trainer evaluates this way, so an evaluation never perturbs its training stream, and a
+    replay with the same seed (``spread eval``, ``report`` videos, ``probe_policy``) repeats it.
+    ``cuda_devices``: the CUDA devices whose RNG state to restore as well.
+    """
+    from spread.evaluation.rollout import evaluate
+
+    with torch.random.fork_rng(devices=list(cuda_devices)):
+        torch.manual_seed(seed)
+        return evaluate(policy_fn, bench, task_index, init_ids, seed=seed, **kwargs)

@@ -485,26 +485,24 @@ class Trainer:
     # -- evaluation -------------------------------------------------------------------------
     def evaluate_task(self, policy, position: int, stage: int, selection: bool, seed: int) -> float:
         """Success rate of ``policy`` on the task at stream position ``position``."""
-        from spread.evaluation import PolicyRunner, evaluate
+        from spread.evaluation.policy_runner import PolicyRunner, evaluate_seeded
 
         cfg = self.cfg
         task = self.task_order[position]
         policy = self.method.eval_policy(policy, stage, self.ctx)
         runner = PolicyRunner(policy, self.embeddings[position], cfg.data.seq_len, self.device, seed=seed)
         started = time.perf_counter()
-        devices = [self.device.index or 0] if self.device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):  # evaluation never perturbs the training RNG stream
-            torch.manual_seed(seed)
-            result = evaluate(
-                runner,
-                self.bench,
-                task,
-                eval_init_ids(cfg, self.bench, task, selection),
-                n_workers=cfg.eval.n_envs,
-                image_size=cfg.data.image_size,
-                max_steps=cfg.eval.max_steps or None,
-                seed=seed,
-            )
+        result = evaluate_seeded(
+            runner,
+            self.bench,
+            task,
+            eval_init_ids(cfg, self.bench, task, selection),
+            seed,
+            cuda_devices=[self.device.index or 0] if self.device.type == "cuda" else [],
+            n_workers=cfg.eval.n_envs,
+            image_size=cfg.data.image_size,
+            max_steps=cfg.eval.max_steps or None,
+        )
         self.results["timings"]["eval_s"] += time.perf_counter() - started
         if cfg.log.progress:  # evaluations take minutes on a CPU: say what just happened
             from tqdm.auto import tqdm
