@@ -2,22 +2,46 @@
 checkpoint, the project's own errors at the command line. Each test reproduces a failure of issue 25.
 """
 
+import contextlib
+import importlib.util
 import json
 import os
+import random
+import resource
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from spread.training import run_training
-from spread.training.checkpoint import CheckpointError
+from spread.training.checkpoint import (
+    CHECKSUMS,
+    CheckpointError,
+    CheckpointStore,
+    RunWriteError,
+    atomic_write_json,
+)
 
 torch.set_num_threads(1)
 BENCH = "tabletop_object"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_fault_suite():
+    spec = importlib.util.spec_from_file_location("fault_suite", ROOT / "benchmarks" / "fault_suite.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["fault_suite"] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+fault_suite = load_fault_suite()  # benchmarks/fault_suite.py: its helpers, and the whole suite (slow)
 
 
 def run_env():
@@ -46,8 +70,7 @@ def checkpoint_folders(out):
     return sorted((out / "checkpoints").glob("ckpt_*"))
 
 
-def truncate(path):
-    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+truncate = fault_suite.truncate  # cuts a file to half its size
 
 
 def train_argv(out, demo_dir, *extra):
@@ -215,10 +238,7 @@ def test_project_errors_reach_the_cli_user_as_one_line(finished_run, demo_dir, t
 
 # ------------------------------------------------------------------ 5. SIGINT / SIGTERM: stop, resume
 
-DETERMINISTIC = [
-    "train.deterministic=true", "device.device=cpu", "device.num_threads=1",
-    "train.n_epochs=2", "train.max_steps_per_epoch=4",
-]  # fmt: skip
+DETERMINISTIC = fault_suite.DETERMINISTIC  # 2 epochs of 4 steps, on the CPU, deterministic
 
 
 def stop_after_steps(monkeypatch, n_steps: int, signum=signal.SIGTERM):
@@ -315,3 +335,168 @@ def test_a_nan_gradient_stops_before_the_step_and_keeps_the_checkpoint_finite(
         run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
     policy_state, _ = CheckpointStore(out / "checkpoints").load_latest()
     assert all(torch.isfinite(v).all() for v in policy_state.values() if v.is_floating_point())
+
+
+# ------------------------------------------------------------------ 7. the fault suite's cases, fast
+
+
+class TinyPolicy(torch.nn.Linear):
+    def __init__(self):
+        super().__init__(2, 2)
+        self.config = type("C", (), {"to_dict": lambda self: {"in": 2}})()
+
+
+@contextlib.contextmanager
+def file_size_limit(n_bytes: int):
+    """A full disk's emulation in this process: a write past ``n_bytes`` fails with EFBIG."""
+    limits, handler = resource.getrlimit(resource.RLIMIT_FSIZE), signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (n_bytes, limits[1]))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+        signal.signal(signal.SIGXFSZ, handler)
+
+
+def test_a_full_disk_is_one_error_naming_the_file_and_keeps_the_previous_checkpoint(tmp_path):
+    store, policy = CheckpointStore(tmp_path / "checkpoints"), TinyPolicy()
+    store.save(policy, {"step": 1})
+    with file_size_limit(50_000):
+        with pytest.raises(RunWriteError, match=r"cannot write .*training_state.safetensors: File too large"):
+            store.save(policy, {"step": 2, "replay": torch.zeros(100_000)})
+        with pytest.raises(RunWriteError, match=r"results.json: File too large; what was written before"):
+            atomic_write_json(tmp_path / "results.json", {"curve": [0.5] * 20_000})
+    assert not list(tmp_path.rglob(".*.tmp*"))  # no half-written file holds the space
+    assert store.load_latest()[1] == {"step": 1} and not (tmp_path / "results.json").exists()
+    store.save(policy, {"step": 2})  # with room, the next save goes on from the intact one
+    assert store.load_latest()[1] == {"step": 2}
+
+
+def test_a_full_disk_at_the_command_line_is_one_line(demo_dir, tmp_path, capsys):
+    from spread.cli import main
+
+    with file_size_limit(1000):  # config.json is the first file `spread train` writes
+        assert main(train_argv(tmp_path / "run", demo_dir)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("spread train: error: cannot write "), err
+    assert "config.json: File too large" in err
+
+
+def test_a_read_only_out_is_one_line_and_changes_nothing(finished_run, demo_dir, tmp_path, capsys):
+    from spread.cli import main
+
+    out = tmp_path / "run"
+    with fault_suite.read_only_copy(finished_run[0], out) as how:
+        if how is None:
+            pytest.skip("not testable as root without mount: chmod does not stop root")
+        before = fault_suite.tree(out)
+        assert main(train_argv(out, demo_dir)) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("spread train: error: cannot write "), err
+        assert ("Read-only file system" in err or "Permission denied" in err) and "intact" in err
+        assert fault_suite.tree(out) == before
+
+
+def flip(path, offset: int, bit: int = 3) -> None:
+    fault_suite.flip_bit(path, random.Random(0), [(offset, 1)], bit)  # that byte, that bit
+
+
+@pytest.mark.parametrize("name", ["model.safetensors", "training_state.safetensors"])
+def test_a_bit_flipped_checkpoint_is_caught_by_its_checksum_and_passed_over(tmp_path, name):
+    store, policy = CheckpointStore(tmp_path / "checkpoints"), TinyPolicy()
+    store.save(policy, {"step": 1, "weights": torch.ones(8)})
+    latest = store.save(policy, {"step": 2, "weights": torch.ones(8)})
+    offset = fault_suite.safetensors_data_start(latest / name) + 4
+    flip(latest / name, offset)  # loads as a wrong number without the checksum
+    with pytest.warns(UserWarning, match=rf"{latest.name}/{name}: contents do not match their checksum"):
+        _, state = store.load_latest()
+    assert state["step"] == 1
+    flip(latest / name, offset)  # flipped back
+    (latest / CHECKSUMS).unlink()  # as a checkpoint written before checksums were kept: it loads
+    assert store.load_latest()[1]["step"] == 2
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bit-flipped"])
+def test_a_corrupt_results_json_is_one_line_from_spread_report(finished_run, tmp_path, capsys, damage):
+    from spread.cli import main
+
+    out = copy_run(finished_run, tmp_path)
+    if damage == "truncated":
+        truncate(out / "results.json")
+    else:  # a high bit: no longer UTF-8 text
+        flip(out / "results.json", 40, bit=7)
+    assert main(["report", str(out), "--out", str(tmp_path / "report"), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("spread report: error: "), err
+    assert "results.json: not valid JSON" in err
+
+
+def task0_demos(demo_dir) -> Path:
+    from spread.benchmarks import get_benchmark
+    from spread.data.hdf5 import demo_file_name
+
+    return demo_dir / demo_file_name(get_benchmark(BENCH).task(0).name)
+
+
+def demo_copy(demo_dir, tmp_path) -> Path:
+    (tmp_path / "demos").mkdir()
+    return Path(shutil.copy(task0_demos(demo_dir), tmp_path / "demos"))
+
+
+def test_a_bit_flipped_demo_file_is_refused_in_one_error_naming_the_key(finished_run, demo_dir, tmp_path):
+    from spread.data.hdf5 import DemoFileError, read_task_demos
+
+    path = demo_copy(demo_dir, tmp_path)
+    spans = [(key, start) for key, start, _ in fault_suite.hdf5_spans(path) if key.endswith("/actions")]
+    key, start = spans[0]  # raw float32 actions: only their checksum tells a flipped bit
+    flip(path, start + 5)
+    with pytest.raises(DemoFileError, match=rf"\[{key}\]: unreadable .*; delete it and the same command"):
+        read_task_demos(path)
+
+
+def test_a_truncated_demo_file_is_recorded_again_with_one_warning(finished_run, demo_dir, tmp_path):
+    from spread.benchmarks import get_benchmark
+    from spread.cli import _one_line_warning
+    from spread.data.demos import record_demos
+    from spread.data.hdf5 import read_task_demos
+
+    path = demo_copy(demo_dir, tmp_path)
+    truncate(path)
+    with pytest.warns(UserWarning, match=r"re-recording .*hdf5: not a readable HDF5 file") as caught:
+        record_demos(get_benchmark(BENCH), path.parent, tasks=[0], num_demos=2, image_size=32, progress=False)
+    original = read_task_demos(task0_demos(demo_dir))
+    assert all(np.array_equal(a, b) for a, b in zip(read_task_demos(path).actions, original.actions))
+    warning = next(w for w in caught if "re-recording" in str(w.message))  # as `spread` prints it: one line
+    assert _one_line_warning(warning.message, warning.category, warning.filename, warning.lineno) == (
+        f"warning: {warning.message}\n"
+    )
+
+
+def test_a_failure_inside_a_recording_worker_is_one_line(tmp_path, capsys):
+    from spread.benchmarks import get_benchmark
+    from spread.cli import main
+    from spread.data.demos import lock_path
+    from spread.data.hdf5 import demo_file_name
+
+    out = tmp_path / "demos"
+    lock_path(out / demo_file_name(get_benchmark(BENCH).task(0).name)).mkdir(parents=True)  # cannot be opened
+    argv = ["demos", "--benchmark", BENCH, "--out", str(out), "--num-demos", "1", "--image-size", "32"]
+    assert main([*argv, "--tasks", "0", "--workers", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(
+        "spread demos: error: recording tabletop_object task 0 "
+    )
+    assert "IsADirectoryError" in err
+
+
+# ------------------------------------------------------------------ 8. the whole suite, on real subprocesses
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_the_fault_suite_survives_every_case(tmp_path):
+    rows = fault_suite.run_suite(tmp_path, seed=0, kills=4)
+    failed = {row.case for row in rows if row.survived is False}
+    assert failed == set(fault_suite.KNOWN_OPEN), fault_suite.markdown(rows)
+    kills = [row for row in rows if row.case.startswith("SIGKILL ")]
+    assert len(kills) == 4 and all(row.survived for row in kills), fault_suite.markdown(rows)

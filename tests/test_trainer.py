@@ -242,6 +242,7 @@ def test_a_run_resumed_from_before_per_episode_draws_says_so(tmp_path, demo_dir)
     state = load_tree(state_file)
     del state["results"]["eval_action_draws"]  # as a checkpoint written before the key existed
     save_tree(state_file, state)
+    (state_file.parent / "checksums.json").unlink()  # which had no checksums either
     assert smoke("sequential", out, demo_dir)["eval_action_draws"] == "shared_then_per_episode"
 
 

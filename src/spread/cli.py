@@ -7,12 +7,15 @@ Each sub-command lives in the module that owns it and exposes ``add_arguments(pa
 The project's own errors (every exception class defined in a ``spread`` module: ConfigError,
 CheckpointError, DemoFileError, RunLockError, ...) reach the user as one line,
 ``spread <cmd>: error: <message>``, and exit status 2; ``spread --debug <cmd>`` or
-``SPREAD_DEBUG=1`` shows the traceback instead. Any other exception is a bug and keeps its traceback.
+``SPREAD_DEBUG=1`` shows the traceback instead. So does a disk that is full, read-only or not ours
+to write (an OSError such as ENOSPC or EROFS): the user's to fix, not a bug. Any other exception is a
+bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -40,11 +43,22 @@ def is_project_error(exc: BaseException) -> bool:
     return any(cls.__module__.split(".")[0] == "spread" for cls in type(exc).__mro__)
 
 
+DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM})
+
+
+def is_disk_error(exc: BaseException) -> bool:
+    """A write the disk refused (full, read-only, no permission), from any library."""
+    return isinstance(exc, OSError) and exc.errno in DISK_ERRNOS
+
+
 _default_formatwarning = warnings.formatwarning
+_PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
-    if category.__module__.split(".")[0] == "spread":  # its own warnings name what they are about
+    # its own warnings name what they are about: a spread category, or a plain one raised in its code
+    ours = category is UserWarning and os.path.abspath(filename).startswith(_PACKAGE)
+    if ours or category.__module__.split(".")[0] == "spread":
         return f"warning: {message}\n"
     return _default_formatwarning(message, category, filename, lineno, line)
 
@@ -96,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"spread {name}: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
-        if debug_enabled() or not is_project_error(exc):
+        if debug_enabled() or not (is_project_error(exc) or is_disk_error(exc)):
             raise
         status = getattr(exc, "exit_status", 2)  # a stop on request (a signal) is not an error
-        print(f"spread {name}: {'error: ' if status == 2 else ''}{exc}", file=sys.stderr)
+        message = " ".join(str(exc).split())  # h5py's messages span lines
+        print(f"spread {name}: {'error: ' if status == 2 else ''}{message}", file=sys.stderr)
         return status
     finally:
         warnings.formatwarning = previous_format

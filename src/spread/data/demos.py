@@ -45,6 +45,10 @@ class ExpertFailure(RuntimeError):
     """The scripted expert fails too often to record the requested demonstrations."""
 
 
+class RecordingError(RuntimeError):
+    """Recording one task's demos failed in a worker process; names the task and the cause."""
+
+
 def _check_expert_action(action, task_name: str) -> np.ndarray:
     action = np.asarray(action, dtype=np.float32)
     if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
@@ -110,7 +114,7 @@ def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: in
     try:
         info = inspect_demo_file(path)
     except DemoFileError as exc:
-        warnings.warn(f"re-recording {path}: {exc}", stacklevel=2)
+        warnings.warn(f"re-recording {exc}", stacklevel=2)  # exc names the file
         return "redo"
     recorded = (
         info.attrs.get("benchmark"),
@@ -120,9 +124,11 @@ def _finished_file_state(bench, task, path: Path, num_demos: int, image_size: in
     )
     wanted = (bench.name, task.name, (image_size, image_size), bench.version)
     if recorded != wanted:
-        raise ValueError(
-            f"{path} holds (benchmark, task, image size, benchmark version) {recorded}, not {wanted}; "
-            "choose another output directory or delete the file"
+        raise DemoFileError(
+            path,
+            "data.attrs",
+            f"holds (benchmark, task, image size, benchmark version) {recorded}, not {wanted}; "
+            "choose another output directory or delete the file",
         )
     return "done" if info.n_demos >= num_demos else "extend"
 
@@ -314,11 +320,13 @@ def record_demos(
             for k, future in zip(tasks, futures):
                 try:
                     paths.append(Path(future.result()))
-                except ExpertFailure:
+                except (ExpertFailure, DemoFileError):  # already name the task or the file
                     raise
-                except Exception as exc:
-                    raise RuntimeError(f"recording {bench.name} task {k} ({bench.task(k).name}) failed: "
-                                       f"{type(exc).__name__}: {exc}") from exc  # fmt: skip
+                except Exception as exc:  # a worker's bug, a full disk, a worker killed: one line
+                    cause = " ".join(f"{type(exc).__name__}: {exc}".split())
+                    raise RecordingError(
+                        f"recording {bench.name} task {k} ({bench.task(k).name}) failed: {cause}"
+                    ) from exc
             return paths
     finally:
         bar.close()

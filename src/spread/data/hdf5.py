@@ -14,6 +14,8 @@ Layout (what LIBERO's ``scripts/create_dataset.py`` writes, and robomimic reads)
 The writer appends one episode at a time to ``<name>.partial`` and only ``finalize()`` renames it to
 the final name, so a file under its final name is always complete. ``num_samples`` is the last thing
 written for a demo: a demo group without it is an interrupted write and is dropped on resume.
+Every array is written with HDF5's fletcher32 checksum (which any HDF5 reader checks), so a flipped
+bit fails the read with ``DemoFileError`` instead of loading as a wrong number.
 """
 
 from __future__ import annotations
@@ -270,8 +272,12 @@ def read_task_demos(
                         states = None  # official files always have them; tolerate files without
                     else:
                         states.append(np.asarray(demo["states"][()], dtype=np.float64))
-            except OSError as exc:  # a truncated file opens but fails when the data is read
-                raise DemoFileError(path, key, f"unreadable (truncated or corrupt file?): {exc}") from None
+            except OSError as exc:  # a truncated or bit-flipped file opens but fails when the data is read
+                again = (
+                    "; delete it and the same command records it again" if info.attrs.get("scripted") else ""
+                )
+                problem = f"unreadable (truncated or corrupt file?): {exc}{again}"
+                raise DemoFileError(path, key, problem) from None
     return TaskDemos(path, info.language, info.demo_names, actions, obs, states, info.attrs)
 
 
@@ -409,7 +415,8 @@ class DemoWriter:
                     raise ValueError(f"{key} must be uint8 (T, H, W, 3); got {value.dtype} {value.shape}")
         index = self.n_demos
         group = self._data.create_group(f"demo_{index}")
-        group.create_dataset("actions", data=actions)
+        # fletcher32: a flipped bit fails the read (DemoFileError) instead of training on a wrong number
+        group.create_dataset("actions", data=actions, fletcher32=True)
         for key, value in arrays.items():
             image = value.ndim == 4
             group.create_dataset(
@@ -418,6 +425,7 @@ class DemoWriter:
                 compression=self.compression if image else None,
                 compression_opts=1 if image and self.compression == "gzip" else None,
                 chunks=(min(length, 16), *value.shape[1:]) if image else None,
+                fletcher32=True,
             )
         if states is not None:
             group.attrs["init_state"] = arrays["states"][0]

@@ -223,6 +223,8 @@ def read_results(path: Path | str) -> RunResult:
         text = path.read_text()
     except OSError as err:
         raise ResultsError(path, None, f"cannot be read ({err.strerror or err})") from err
+    except UnicodeDecodeError as err:  # a flipped high bit
+        raise ResultsError(path, None, f"not valid JSON (not UTF-8 text at byte {err.start})") from err
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:

@@ -6,6 +6,7 @@ Layout of one checkpoint folder::
     config.json            the PolicyConfig to rebuild it
     training_state.safetensors   everything else: algorithm state (teacher, Fisher, masks,
                            replay indices), optimizer, scheduler, RNG states, run progress
+    checksums.json         the sha256 of each of the three, written after them
 
 ``training_state`` holds an arbitrary tree (dicts with str/int keys, lists, tuples, tensors,
 numpy arrays, JSON scalars): tensors go into the safetensors payload, the tree's shape into its
@@ -13,11 +14,15 @@ metadata. Every file is written to a temporary name, fsynced and ``os.replace``d
 fsynced), and a run's ``latest.json`` pointer moves only after a whole folder is complete, so a
 kill at any moment leaves the previous checkpoint intact and nothing truncated is ever read as
 valid. The last two checkpoints are kept: one that fails to load anyway (a bad disk, a copy cut
-short) is reported in one warning and the one before it is used.
+short, a flipped bit its checksum catches) is reported in one warning and the one before it is used.
+A write that fails (a full disk, a read-only folder) removes its temporary file and raises
+``RunWriteError`` naming the file: what was written before stays as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import re
@@ -31,6 +36,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 _TREE_KEY = "spread_tree"
+CHECKSUMS = "checksums.json"
+_CHECKED = ("model.safetensors", "config.json", "training_state.safetensors")
 
 
 class CheckpointError(RuntimeError):
@@ -39,6 +46,30 @@ class CheckpointError(RuntimeError):
 
 class CheckpointWarning(UserWarning):
     """A checkpoint that does not load and was passed over for the one before it."""
+
+
+class RunWriteError(OSError):
+    """A run file that cannot be written (a full disk, a read-only folder); names the file."""
+
+    def __init__(self, path: Path | str, code: int):
+        super().__init__(code, os.strerror(code), str(path))
+
+    def __str__(self) -> str:
+        return (
+            f"cannot write {self.filename}: {self.strerror}; what was written before is intact, and the "
+            "same command resumes once it can write there"
+        )
+
+    def __reduce__(self):
+        return (type(self), (self.filename, self.errno))
+
+
+def _os_error_code(exc: BaseException) -> int | None:
+    """The errno of a failed write: an OSError's, or the one safetensors puts in its message."""
+    if isinstance(exc, OSError):
+        return exc.errno
+    found = re.search(r"os error (\d+)", str(exc)) if type(exc).__name__ == "SafetensorError" else None
+    return int(found.group(1)) if found else None
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -55,22 +86,36 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _fsync_replace(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb+") as handle:
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+def _write_atomic(path: Path, write) -> None:
+    """``write(tmp)``, fsync, rename onto ``path``; on any failure the temporary file is removed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):  # on a full disk it would hold the space the next try needs
+            tmp.unlink()
+        code = _os_error_code(exc)
+        if code is None or isinstance(exc, RunWriteError):
+            raise
+        raise RunWriteError(path, code) from exc
     _fsync_dir(path.parent)
+
+
+def _make_dir(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise RunWriteError(folder, exc.errno) from exc
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    _write_atomic(path, lambda tmp: Path(tmp).write_bytes(data))
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -116,11 +161,8 @@ def _decode(node: Any, tensors: dict[str, torch.Tensor]) -> Any:
 def save_tree(path: Path, tree: Any) -> None:
     """Store a nested state atomically as one safetensors file."""
     tensors: dict[str, torch.Tensor] = {}
-    encoded = _encode(tree, tensors)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save_file(tensors, str(tmp), metadata={_TREE_KEY: json.dumps(encoded)})
-    _fsync_replace(tmp, path)
+    metadata = {_TREE_KEY: json.dumps(_encode(tree, tensors))}
+    _write_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
 
 
 def load_tree(path: Path) -> Any:
@@ -155,11 +197,9 @@ def saved_policy_stages(run_dir: Path) -> list[int]:
 def save_policy(folder: Path, policy: torch.nn.Module) -> None:
     """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    _make_dir(folder)
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    tmp = folder / f".model.safetensors.tmp{os.getpid()}"
-    save_file(state, str(tmp))
-    _fsync_replace(tmp, folder / "model.safetensors")
+    _write_atomic(folder / "model.safetensors", lambda tmp: save_file(state, str(tmp)))
     atomic_write_json(folder / "config.json", policy.config.to_dict())
 
 
@@ -188,6 +228,28 @@ def load_policy(folder: Path, device: str | torch.device = "cpu"):
 _FOLDER = re.compile(r"^ckpt_(\d+)$")
 
 
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _verify_checksums(folder: Path) -> None:
+    """Each file against the checksum saved with it: safetensors reads a flipped bit as a wrong weight."""
+    path = folder / CHECKSUMS
+    if not path.is_file():
+        return  # a checkpoint written before checksums were kept
+    try:
+        expected = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: unreadable checksums ({exc})") from None
+    if not isinstance(expected, dict):
+        raise CheckpointError(f"{path}: unreadable checksums (not a JSON object)")
+    for name, digest in expected.items():
+        file = folder / str(name)
+        if file.is_file() and _sha256(file) != digest:
+            raise CheckpointError(f"{file}: contents do not match their checksum (a corrupt file)")
+
+
 class CheckpointStore:
     """Numbered checkpoint folders under ``root`` with an atomically moved ``latest.json`` pointer.
 
@@ -202,7 +264,7 @@ class CheckpointStore:
         self._loaded: int | None = None  # the number load_latest fell back to, when it did
 
     def save(self, policy: torch.nn.Module, training_state: Any) -> Path:
-        self.root.mkdir(parents=True, exist_ok=True)
+        _make_dir(self.root)
         if self._loaded is not None:
             latest = self._loaded
         else:
@@ -216,6 +278,7 @@ class CheckpointStore:
             shutil.rmtree(folder)
         save_policy(folder, policy)
         save_tree(folder / "training_state.safetensors", training_state)
+        atomic_write_json(folder / CHECKSUMS, {name: _sha256(folder / name) for name in _CHECKED})
         atomic_write_json(self.root / "latest.json", {"folder": folder.name, "number": number})
         self._loaded = None
         for old in self.folder_numbers():
@@ -259,6 +322,7 @@ class CheckpointStore:
         for n in reversed(candidates):
             folder = self.root / f"ckpt_{n:06d}"
             try:
+                _verify_checksums(folder)
                 loaded = load_policy_state(folder), load_tree(folder / "training_state.safetensors")
             except CheckpointError as exc:
                 problems.append(str(exc))
