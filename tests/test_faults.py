@@ -500,3 +500,12 @@ def test_the_fault_suite_survives_every_case(tmp_path):
     assert failed == set(fault_suite.KNOWN_OPEN), fault_suite.markdown(rows)
     kills = [row for row in rows if row.case.startswith("SIGKILL ")]
     assert len(kills) == 4 and all(row.survived for row in kills), fault_suite.markdown(rows)
+
+
+def test_the_same_command_restores_a_finished_runs_damaged_results(finished_run, demo_dir, tmp_path):
+    out = copy_run(finished_run, tmp_path)
+    before = (out / "results.json").read_text()
+    truncate(out / "results.json")
+    results = run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    assert results["status"] == "complete"
+    assert (out / "results.json").read_text() == before  # as the checkpoint holds it, resumed not bumped

@@ -736,8 +736,6 @@ class Trainer:
         policy_state, state = loaded
         self.policy.load_state_dict(policy_state)
         self.results = state["results"]
-        self.results["timings"].setdefault("resumed", 0)
-        self.results["timings"]["resumed"] += 1
         # a run begun before per-episode action draws evaluates with them from here on
         self.results.setdefault("eval_action_draws", "shared_then_per_episode")
         self.ctx.stage = state["progress"]["stage"]
@@ -762,7 +760,10 @@ class Trainer:
         self.probe_latents = None
         state = self._restore()
         if self.results["status"] == "complete":
+            self.write_results()  # a damaged or deleted results.json comes back from the checkpoint
             return self.results
+        if state is not None:
+            self.results["timings"]["resumed"] = self.results["timings"].get("resumed", 0) + 1
         progress = (
             state["progress"] if state else {"stage": 0, "epoch": -1, "best_score": -1.0, "best_epoch": 0}
         )
