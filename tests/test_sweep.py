@@ -163,6 +163,20 @@ def test_grid_files_json_and_yaml(tmp_path: Path) -> None:
         load_grid_file(unknown)
 
 
+def test_a_signal_that_stops_a_run_stops_the_sequential_sweep(tmp_path: Path) -> None:
+    from spread.training.trainer import TrainingInterrupted
+
+    started = []
+
+    def stopped(spec, run_dir, force):
+        started.append(spec)
+        raise TrainingInterrupted("stopped by SIGTERM after epoch 1 of stage 0 (step 4)", 15)
+
+    with pytest.raises(TrainingInterrupted, match="SIGTERM"):
+        run_sweep(grid(), tmp_path, backend="sequential", run_fn=stopped, log=quiet, report=False)
+    assert len(started) == 1  # the next run of the grid did not start
+
+
 def test_sequential_sweep_skips_finished_and_reports(tmp_path: Path) -> None:
     specs = grid()
     trainer = FakeTrainer()

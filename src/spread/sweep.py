@@ -365,6 +365,8 @@ def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int 
     try:
         run_fn(spec, run_dir, force)
     except Exception as err:  # noqa: BLE001 - every failure is reported, none stops the sweep
+        if getattr(err, "exit_status", None):  # a stop the user asked for (SIGINT / SIGTERM) ends the sweep
+            raise
         detail = "".join(traceback.format_exception_only(type(err), err)).strip()
         tb = traceback.format_exc()
         (run_dir / "sweep_error.txt").write_text(tb)
