@@ -16,11 +16,11 @@ from spread.report.aggregate import Variant
 
 def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[str]:
     """Film every task for each variant; return notes (what was written, what was not and why)."""
-    import torch
 
     from spread.algos import build_method
     from spread.benchmarks import get_benchmark
-    from spread.evaluation import PolicyRunner, evaluate, save_video
+    from spread.evaluation import PolicyRunner, save_video
+    from spread.evaluation.policy_runner import evaluate_seeded
     from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
     from spread.training.trainer import load_run_config, matrix_eval_seed, task_embeddings
 
@@ -48,10 +48,9 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
         for position, task_index in enumerate(run.task_order):
             seed = matrix_eval_seed(cfg.seed, position, last_stage)
             runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len, seed=seed)
-            torch.manual_seed(seed)
-            result = evaluate(
-                runner, bench, task_index, [0], n_workers=0, image_size=cfg.data.image_size,
-                max_steps=cfg.eval.max_steps or None, seed=seed, video_episodes=[0],
+            result = evaluate_seeded(
+                runner, bench, task_index, [0], seed, n_workers=0, image_size=cfg.data.image_size,
+                max_steps=cfg.eval.max_steps or None, video_episodes=[0],
             )  # fmt: skip
             outcome = "success" if result.successes[0] else "failure"
             save_video(result.videos[0], folder / f"task{position + 1}_{outcome}.mp4", fps=fps)
