@@ -147,36 +147,11 @@ def _demos_exist(root: Path) -> bool:
 
 def step_seconds(cfg, batch_size: int, teacher: bool, repeats: int = 3) -> float:
     """Seconds of one training step of ``cfg``'s policy at ``batch_size`` (random data, this machine)."""
-    import torch
-
-    from spread.models import ResNetTPolicy
+    from spread.models.policy import time_train_step
     from spread.training.trainer import build_policy_config
 
-    config = build_policy_config(cfg, joint_dim=7, gripper_dim=2, text_dim=384)
-    policy = ResNetTPolicy(config)
-    frozen = ResNetTPolicy(config).eval() if teacher else None
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    n, length, size = batch_size, config.seq_len, config.image_size
-    batch = {
-        "agentview_rgb": torch.rand(n, length, 3, size, size),
-        "eye_in_hand_rgb": torch.rand(n, length, 3, size, size),
-        "joint_states": torch.randn(n, length, 7),
-        "gripper_states": torch.randn(n, length, 2),
-        "task_emb": torch.randn(n, 384),
-        "actions": torch.rand(n, length, 7) * 2 - 1,
-    }
-    times = []
-    for _ in range(repeats + 1):  # the first warms up
-        start = time.perf_counter()
-        if frozen is not None:
-            with torch.no_grad():
-                frozen(batch)
-        loss = -policy(batch).dist.log_prob(batch["actions"]).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        times.append(time.perf_counter() - start)
-    return min(times[1:])
+    config = build_policy_config(cfg, joint_dim=7, gripper_dim=2, text_dim=384)  # tabletop, MiniLM
+    return time_train_step(config, batch_size, repeats, teacher=teacher)
 
 
 def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:

@@ -384,12 +384,17 @@ class ResNetTPolicy(nn.Module):
             self.train(was_training)
 
 
-def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5) -> float:
-    """Median seconds of one AdamW step (forward, -log_prob, backward, update) on random data."""
+def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5, teacher: bool = False) -> float:
+    """Median seconds of one AdamW step (forward, -log_prob, backward, update) on random data.
+
+    ``teacher``: each step also runs a frozen eval-mode twin's no-grad forward on the batch, as
+    the distillation methods do.
+    """
     import statistics
     import time
 
     policy = ResNetTPolicy(config).train()
+    frozen = ResNetTPolicy(config).eval() if teacher else None
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4, weight_decay=1e-4)
     s, length = config.image_size, config.seq_len
     batch = {
@@ -403,6 +408,9 @@ def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5) -> 
     times = []
     for _ in range(repeats + 1):  # the first step warms up the allocator
         start = time.perf_counter()
+        if frozen is not None:
+            with torch.no_grad():
+                frozen(batch)
         loss = -policy(batch).dist.log_prob(actions).mean()
         optimizer.zero_grad()
         loss.backward()
