@@ -563,6 +563,7 @@ class Trainer:
         n_steps = first_step = partial["steps"] if partial else 0
         sync_every = self.sync_every()
         guard = FiniteGuard(self.device)
+        stopped = False
         timings = self.results["timings"]
         epoch_start = time.perf_counter()
         for windows in self.stream.epoch(cfg.train.max_steps_per_epoch)[first_step:]:
@@ -582,16 +583,16 @@ class Trainer:
             ctx.step += 1
             if sync_every > 1 and n_steps % sync_every == 0:
                 guard.raise_if_bad(lambda step: self._where(epoch, step))
-            if stoppable and self.stop.signum is not None:
+            stopped = stoppable and self.stop.signum is not None
+            if stopped:
                 break
         guard.raise_if_bad(lambda step: self._where(epoch, step))
-        means = {name: float(value) / max(n_steps, 1) for name, value in sums.items()}
+        totals = {name: float(value) for name, value in sums.items()}  # the epoch's one read-back
         timings["train_s"] += time.perf_counter() - epoch_start
         timings["steps"] += n_steps - first_step
-        if stoppable and self.stop.signum is not None:
-            plain = {name: float(value) for name, value in sums.items()}
-            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": plain, "stream": stream_before})
-        return means
+        if stopped:
+            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": totals, "stream": stream_before})
+        return {name: value / max(n_steps, 1) for name, value in totals.items()}
 
     def train_step(
         self,
