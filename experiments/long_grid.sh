@@ -26,25 +26,24 @@ mkdir -p "$OUT" "$ARCHIVE"
 
 common=(--benchmarks "${SUITES[@]}" --seeds "${SEEDS[@]}" --preset long --out "$OUT"
         --override device.num_threads=1 --backend sequential --no-report)
-spread sweep "${common[@]}" --algos spread --variant "$DISTILL" > "$OUT/worker_spread.log" 2>&1 &
-a=$!
-spread sweep "${common[@]}" --algos er > "$OUT/worker_er.log" 2>&1 &
-b=$!
 archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null || true; }
-while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
-  sleep 300
+# pair ALGO_A VARIANT_A ALGO_B VARIANT_B: two sweep workers side by side, archiving every 5 minutes;
+# fails when a worker was stopped by a signal (exit >= 128), so a stopped grid does not go on
+pair() {
+  spread sweep "${common[@]}" --algos "$1" --variant "$2" > "$OUT/worker_$1.log" 2>&1 &
+  local a=$!
+  spread sweep "${common[@]}" --algos "$3" --variant "$4" > "$OUT/worker_$3.log" 2>&1 &
+  local b=$!
+  while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
+    sleep 300
+    archive
+  done
+  local ra=0 rb=0
+  wait $a || ra=$?
+  wait $b || rb=$?
   archive
-done
-wait $a $b || true
-# second pass: the other two methods, once the first two are done
-spread sweep "${common[@]}" --algos m2distill --variant "$DISTILL" > "$OUT/worker_m2distill.log" 2>&1 &
-a=$!
-spread sweep "${common[@]}" --algos sequential > "$OUT/worker_sequential.log" 2>&1 &
-b=$!
-while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
-  sleep 300
-  archive
-done
-wait $a $b || true
-archive
+  [ $ra -lt 128 ] && [ $rb -lt 128 ]
+}
+pair spread "$DISTILL" er default || exit 1
+pair m2distill "$DISTILL" sequential default || exit 1   # the other two, once the first two are done
 spread report "$ARCHIVE" --out "$OUT/report"
