@@ -276,7 +276,8 @@ def test_audit_settings_are_refused_in_one_line(tmp_path):
                           ("algo.teacher_mode=train", "algo.teacher_mode"),
                           ("eval.keep=first", "eval.keep"),
                           ("train.first_stage_epochs=-1", "train.first_stage_epochs"),
-                          ("algo.distill_on=current", "algo.distill_on")):  # fmt: skip
+                          ("algo.distill_on=current", "algo.distill_on"),
+                          ("device.sync_every=-1", "device.sync_every")):  # fmt: skip
         with pytest.raises(ConfigError, match=key):
             resolve_config(BENCH, "spread", 0, "smoke", [override])
     with pytest.raises(ConfigError, match="needs a replay memory"):
