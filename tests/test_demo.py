@@ -29,7 +29,10 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     for algo in DEMO_ALGOS:
         assert f"| {method_name(algo)} |" in printed
         results = out / "runs" / DEMO_BENCHMARK / algo / "default" / "seed0" / "results.json"
-        assert json.loads(results.read_text())["status"] == "complete"
+        results = json.loads(results.read_text())
+        assert results["status"] == "complete"
+        # the first method trains the first stage; the others load it (spread/training/first_stage.py)
+        assert results.get("first_stage_shared", False) is (algo != DEMO_ALGOS[0])
     demo_files = sorted((data / demo_cache_name(DEMO_BENCHMARK, 32)).glob("*.hdf5"))
     assert len(demo_files) == 2  # the smoke preset learns 2 tasks
     assert (out / "report" / "report.md").is_file()

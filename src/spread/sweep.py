@@ -297,6 +297,9 @@ def run_state(spec: RunSpec, out: Path) -> str:
 
 RunFn = Callable[[RunSpec, Path, bool], Any]
 
+# where a sweep's runs share the first stages they would learn alike (spread/training/first_stage.py)
+FIRST_STAGE_CACHE = "first_stages"
+
 
 def demo_dir_for(spec: RunSpec, out: Path) -> Path:
     """The demo cache a run reads: one per benchmark and image size, shared by the whole sweep.
@@ -326,7 +329,16 @@ def train_run(spec: RunSpec, run_dir: Path, force: bool = False) -> Any:
 
     out = Path(run_dir).parents[3]  # run_dir = OUT/<benchmark>/<algo>/<tag>/seed<k>
     overrides = trainer_overrides(spec, out)
-    return run_training(spec.benchmark, spec.algo, spec.seed, run_dir, spec.preset, overrides, force)
+    return run_training(
+        spec.benchmark,
+        spec.algo,
+        spec.seed,
+        run_dir,
+        spec.preset,
+        overrides,
+        force,
+        first_stage_cache=out / FIRST_STAGE_CACHE,
+    )
 
 
 def prepare_demos(specs: list[RunSpec], out: Path, log=print) -> None:

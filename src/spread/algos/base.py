@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 
@@ -50,6 +50,11 @@ class TrainContext:
 
 class Part:
     """A piece of a method; override only the hooks it needs."""
+
+    # True when the part changes nothing while the first stage trains (no loss term, no batch or
+    # gradient edit, no state), so that stage is plain behaviour cloning and may be shared
+    # between methods (spread/training/first_stage.py); a part that does not say so is not shared
+    plain_first_stage: ClassVar[bool] = False
 
     def start_task(self, ctx: TrainContext) -> None:
         pass
@@ -96,6 +101,11 @@ class Method:
         that evaluate saved policies (report videos, ``experiments/probe_policy.py``) refuse it.
         """
         return any(type(p).eval_policy is not Part.eval_policy for p in self.parts)
+
+    @property
+    def shares_first_stage(self) -> bool:
+        """Whether the first stage is plain behaviour cloning, the same for every such method."""
+        return not self.joint_all_tasks and all(p.plain_first_stage for p in self.parts)
 
     def start_task(self, ctx: TrainContext) -> None:
         for part in self.parts:

@@ -29,6 +29,8 @@ FEATURE_GROUPS = {
 class Replay(Part):
     """ER memory: remember windows of every finished task, concatenate a replay batch to each batch."""
 
+    plain_first_stage = True  # the memory is empty until the first task ends
+
     def __init__(self, n_memories: int, selection: str, batch_size: int):
         self.settings = (n_memories, selection, batch_size)
         self.memory: ReplayMemory | None = None
@@ -93,6 +95,8 @@ class Teacher(Part):
     ``ctx.replay_start``).
     """
 
+    plain_first_stage = True  # there is no teacher before the first task ends
+
     def __init__(self, mode: str = "eval", distill_on: str = "batch"):
         if mode not in TEACHER_MODES:
             raise ValueError(f"unknown teacher mode {mode!r}; choose from {', '.join(TEACHER_MODES)}")
@@ -156,6 +160,8 @@ class FeatureDistillation(Part):
     method without it (same gradients, same random numbers).
     """
 
+    plain_first_stage = True  # a no-op without a teacher
+
     def __init__(
         self, teacher: Teacher, kind: str, rank: int, weights: dict[str, float], reduction: str = "sum"
     ):
@@ -208,6 +214,8 @@ class FeatureDistillation(Part):
 class PolicyDistillation(Part):
     """``distill/policy``: Monte Carlo KL(pi^{k-1} || pi^k) on the top fraction of teacher samples."""
 
+    plain_first_stage = True  # a no-op without a teacher
+
     def __init__(
         self, teacher: Teacher, weight: float, num_samples: int, top_fraction: float, reduction: str = "mean"
     ):
@@ -239,6 +247,8 @@ class OnlineEWC(Part):
     policy, and the success matrix would score a policy no evaluation selected (measured: a
     selected 0.75 re-scored 0.00 after LIBERO's pass; docs/report.md, grid 6).
     """
+
+    plain_first_stage = True  # no anchor before the first task ends
 
     def __init__(self, ewc_lambda: float, gamma: float):
         self.ewc_lambda, self.gamma = ewc_lambda, gamma

@@ -228,7 +228,7 @@ def load_policy(folder: Path, device: str | torch.device = "cpu"):
 _FOLDER = re.compile(r"^ckpt_(\d+)$")
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     with open(path, "rb") as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
@@ -246,7 +246,7 @@ def _verify_checksums(folder: Path) -> None:
         raise CheckpointError(f"{path}: unreadable checksums (not a JSON object)")
     for name, digest in expected.items():
         file = folder / str(name)
-        if file.is_file() and _sha256(file) != digest:
+        if file.is_file() and sha256_file(file) != digest:
             raise CheckpointError(f"{file}: contents do not match their checksum (a corrupt file)")
 
 
@@ -278,7 +278,7 @@ class CheckpointStore:
             shutil.rmtree(folder)
         save_policy(folder, policy)
         save_tree(folder / "training_state.safetensors", training_state)
-        atomic_write_json(folder / CHECKSUMS, {name: _sha256(folder / name) for name in _CHECKED})
+        atomic_write_json(folder / CHECKSUMS, {name: sha256_file(folder / name) for name in _CHECKED})
         atomic_write_json(self.root / "latest.json", {"folder": folder.name, "number": number})
         self._loaded = None
         for old in self.folder_numbers():

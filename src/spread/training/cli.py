@@ -21,6 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="quick", choices=PRESET_NAMES)
     parser.add_argument("--force", action="store_true", help="overwrite a run of another config in --out")
     parser.add_argument(
+        "--first-stage-cache",
+        default=None,
+        metavar="DIR",
+        help="share the first stage with other runs through DIR (Sequential, ER, EWC, M2Distill and "
+        "SPREAD learn it alike; the first run trains and saves it, the others load it)",
+    )
+    parser.add_argument(
         "overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. algo.rank=32"
     )
 
@@ -30,7 +37,14 @@ def run(args: argparse.Namespace) -> int:
     from spread.training.trainer import run_training
 
     results = run_training(
-        args.benchmark, args.algo, args.seed, args.out, args.preset, args.overrides, force=args.force
+        args.benchmark,
+        args.algo,
+        args.seed,
+        args.out,
+        args.preset,
+        args.overrides,
+        force=args.force,
+        first_stage_cache=args.first_stage_cache,
     )
     metrics = results["metrics"]
     print(

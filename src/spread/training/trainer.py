@@ -31,6 +31,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,12 @@ from spread.losses import trusted_inputs
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
+from spread.training.first_stage import (
+    SHARED_RESULT_KEYS,
+    FirstStageCache,
+    FirstStageWarning,
+    first_stage_key,
+)
 from spread.training.run_lock import RunLock
 from spread.training.schedule import TaskSchedule
 
@@ -284,7 +291,14 @@ class Trainer:
 
     OWNED = ("checkpoints", "policies", "tb", "results.json", "config.json")
 
-    def __init__(self, cfg: RunConfig, out: str | os.PathLike, force: bool = False):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        out: str | os.PathLike,
+        force: bool = False,
+        first_stage_cache: str | os.PathLike | None = None,
+    ):
+        """``first_stage_cache``: a folder where runs share their first stage (first_stage.py)."""
         from spread.benchmarks import get_benchmark
 
         self.cfg, self.out = cfg, Path(out)
@@ -307,6 +321,8 @@ class Trainer:
         self._check_init_states()
         self._prepare_out(force)
         self.stop = StopRequest()
+        shared = first_stage_cache is not None and self.method.shares_first_stage
+        self.first_stages = FirstStageCache(first_stage_cache) if shared else None
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -791,6 +807,8 @@ class Trainer:
         n_epochs = (cfg.train.first_stage_epochs if stage == 0 else 0) or cfg.train.n_epochs
         optimizer, schedule = self._make_optimizer(n_epochs, fresh_policy=stage == 0)
         stage_start = time.perf_counter()
+        if stage == 0 and progress is None and self._load_first_stage():
+            return
         if progress is None or progress["epoch"] < 0:
             self.method.start_task(self.ctx)
             if cfg.train.zero_shot_pass:
@@ -830,8 +848,51 @@ class Trainer:
             progress = {"stage": stage, "epoch": epoch, "best_score": best_score, "best_epoch": best_epoch}
             self._checkpoint(progress, optimizer, schedule, best_state)
             self._stop_if_requested(f"after epoch {epoch} of stage {stage}")
+        if stage == 0:
+            self._save_first_stage(best_state, best_epoch)
         self._end_stage(stage, best_state, best_epoch)
         self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
+
+    # -- the first stage shared between methods (first_stage.py) --------------------------------
+    def _first_stage_key(self) -> str:
+        return first_stage_key(self.cfg.to_dict(), versions())
+
+    def _save_first_stage(self, best_state: dict, best_epoch: int) -> None:
+        if self.first_stages is None:
+            return
+        snapshot = {
+            "best_policy": best_state,
+            "best_epoch": best_epoch,
+            "results": {k: self.results[k] for k in SHARED_RESULT_KEYS if k in self.results},
+            "rng": rng_state(),
+            "stream": self.stream.state_dict(),
+            "augmenter": self.augmenter.state_dict(),
+            "step": self.ctx.step,
+        }
+        try:
+            self.first_stages.save(self._first_stage_key(), snapshot, source=str(self.out))
+        except OSError as exc:  # a cache that cannot be written costs the next run time, not this run
+            warnings.warn(f"first stage not shared: {exc}", FirstStageWarning, stacklevel=2)
+
+    def _load_first_stage(self) -> bool:
+        """Take the first stage another run trained identically; False when there is none."""
+        if self.first_stages is None:
+            return False
+        started = time.perf_counter()
+        snapshot = self.first_stages.load(self._first_stage_key())
+        if snapshot is None:
+            return False
+        self.method.start_task(self.ctx)
+        self.results.update(snapshot["results"])
+        set_rng_state(snapshot["rng"])
+        self.stream.load_state_dict(snapshot["stream"])
+        self.augmenter.load_state_dict(snapshot["augmenter"])
+        self.ctx.step = snapshot["step"]
+        best_state = {k: v.to(self.device) for k, v in snapshot["best_policy"].items()}
+        self.results["first_stage_shared"] = True
+        self._end_stage(0, best_state, snapshot["best_epoch"])
+        self.results["timings"]["stages"].append(time.perf_counter() - started)
+        return True
 
     def _end_stage(self, stage: int, best_state: dict, best_epoch: int) -> None:
         self.policy.load_state_dict(best_state)
@@ -937,10 +998,11 @@ def run_training(
     preset: str = "quick",
     overrides=(),
     force: bool = False,
+    first_stage_cache: str | os.PathLike | None = None,
 ) -> dict:
     """Train ``algo`` on ``benchmark`` into ``out`` (resuming if it holds this run); return the results."""
     cfg = resolve_config(benchmark, algo, seed, preset, overrides)
-    return Trainer(cfg, out, force=force).run()
+    return Trainer(cfg, out, force=force, first_stage_cache=first_stage_cache).run()
 
 
 def load_run_config(out: str | os.PathLike) -> RunConfig:

@@ -1,0 +1,90 @@
+"""One first stage for every run that would learn it alike.
+
+Sequential, ER, EWC, M2Distill and SPREAD learn their first stage as plain behaviour cloning: for
+one configuration and seed they produce it bit for bit alike, and only what follows differs. A
+run given a cache folder saves what its first stage produced (the kept policy, its epoch, the
+curves and losses, and every random state as the stage left it); a later run whose key matches
+loads that instead of training, and from there runs exactly as if it had trained it
+(tests/test_first_stage.py compares the two results.json). That is a third of `spread demo` and
+about a fifth of a `long` run.
+
+The key is everything that can change the first stage: the whole config except its ``algo``
+section, the library versions, and the source of this package (a snapshot from other code is
+never reused). A method opts in through ``Method.shares_first_stage``. A snapshot that fails to
+load is reported in one warning and the stage is trained again, which rewrites it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import spread
+from spread.training.checkpoint import (
+    CheckpointError,
+    atomic_write_json,
+    load_tree,
+    save_tree,
+    sha256_file,
+)
+
+# what a first stage writes into results.json (its curves, losses, audit and timings)
+SHARED_RESULT_KEYS = ("curves", "curve_epochs", "losses", "audit", "timings")
+
+
+class FirstStageWarning(UserWarning):
+    pass
+
+
+def source_digest() -> str:
+    """sha256 over this package's Python source (paths and bytes)."""
+    root = Path(spread.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def first_stage_key(config: dict, versions: dict[str, str]) -> str:
+    """The cache key of a run's first stage: its config without ``algo``, versions, source."""
+    shared = {section: value for section, value in config.items() if section != "algo"}
+    blob = json.dumps({"config": shared, "versions": versions, "source": source_digest()}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+class FirstStageCache:
+    """``ROOT/<key>.safetensors`` (the snapshot) and ``ROOT/<key>.json`` (its checksum and source)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def _paths(self, key: str) -> tuple[Path, Path]:
+        return self.root / f"{key}.safetensors", self.root / f"{key}.json"
+
+    def load(self, key: str) -> dict[str, Any] | None:
+        """The snapshot saved under ``key``, or None (absent, or damaged: then one warning)."""
+        data, meta = self._paths(key)
+        if not data.exists():
+            return None
+        try:
+            info = json.loads(meta.read_text())
+            if sha256_file(data) != info["sha256"]:
+                raise CheckpointError(f"{data}: checksum mismatch")
+            return load_tree(data)
+        except (OSError, ValueError, KeyError, TypeError, CheckpointError) as exc:
+            warnings.warn(
+                f"first-stage snapshot {data} does not load ({exc}); training the first stage again",
+                FirstStageWarning,
+                stacklevel=2,
+            )
+            return None
+
+    def save(self, key: str, snapshot: dict[str, Any], source: str) -> None:
+        """Write atomically: the data first, then the checksum file that makes it valid."""
+        data, meta = self._paths(key)
+        self.root.mkdir(parents=True, exist_ok=True)
+        save_tree(data, snapshot)
+        atomic_write_json(meta, {"sha256": sha256_file(data), "source_run": source})

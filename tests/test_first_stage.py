@@ -1,0 +1,79 @@
+"""A shared first stage: a run that loads it ends exactly where training it would have.
+
+The reference is independent of the sharing code: the golden artifacts (tests/golden/), recorded
+by runs that trained every stage themselves.
+"""
+
+import json
+import warnings
+
+import pytest
+from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable
+
+from spread.algos import build_method
+from spread.training import resolve_config, run_training
+from spread.training.first_stage import FirstStageWarning
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("demos")
+
+
+def _run(algo, preset, extra, demo_dir, out, cache):
+    overrides = [f"data.demo_dir={demo_dir / preset}", *DETERMINISTIC, *extra]
+    return run_training("tabletop_object", algo, 0, out, preset, overrides, first_stage_cache=cache)
+
+
+def _differs_from_golden(results: dict, case: str, shared: bool = True) -> list[str]:
+    got = comparable(results)
+    assert got.pop("first_stage_shared", False) is shared, "the first stage was not loaded / trained as meant"
+    golden = json.loads((GOLDEN / f"{case}.json").read_text())
+    # the config is the run's own (the golden one predates keys added since), everything else must match
+    return sorted(k for k in set(golden) | set(got) if k != "config" and golden.get(k) != got.get(k))
+
+
+@pytest.mark.parametrize(
+    ("trainer", "loader", "preset", "extra"),
+    [
+        ("sequential", "er", "smoke", []),
+        ("sequential", "ewc", "smoke", []),
+        ("er", "spread", "quick", QUICK_SHORT),
+    ],
+)
+def test_a_loaded_first_stage_ends_as_a_trained_one(trainer, loader, preset, extra, demo_dir, tmp_path):
+    cache = tmp_path / "first_stages"
+    first = _run(trainer, preset, extra, demo_dir, tmp_path / trainer, cache)
+    assert "first_stage_shared" not in first
+    assert len(list(cache.glob("*.safetensors"))) == 1
+    second = _run(loader, preset, extra, demo_dir, tmp_path / loader, cache)
+    assert _differs_from_golden(second, f"{preset}_{loader}") == []
+
+
+def test_a_damaged_snapshot_is_trained_again_and_rewritten(demo_dir, tmp_path):
+    cache = tmp_path / "first_stages"
+    _run("sequential", "smoke", [], demo_dir, tmp_path / "seq", cache)
+    (snapshot,) = cache.glob("*.safetensors")
+    data = bytearray(snapshot.read_bytes())
+    data[-10] ^= 0xFF  # a flipped bit in the tensors: only the checksum sees it
+    snapshot.write_bytes(bytes(data))
+    with pytest.warns(FirstStageWarning, match="does not load"):
+        results = _run("er", "smoke", [], demo_dir, tmp_path / "er", cache)
+    assert _differs_from_golden(results, "smoke_er", shared=False) == []  # trained it itself
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FirstStageWarning)  # rewritten: it loads now
+        again = _run("spread", "smoke", [], demo_dir, tmp_path / "spread", cache)
+    assert _differs_from_golden(again, "smoke_spread") == []
+
+
+def test_another_seed_or_setting_does_not_match(demo_dir, tmp_path):
+    cache = tmp_path / "first_stages"
+    _run("sequential", "smoke", [], demo_dir, tmp_path / "seq", cache)
+    other = _run("er", "smoke", ["train.lr=0.002"], demo_dir, tmp_path / "er", cache)
+    assert "first_stage_shared" not in other
+    assert len(list(cache.glob("*.safetensors"))) == 2
+
+
+@pytest.mark.parametrize(("algo", "shares"), [("packnet", False), ("multitask", False), ("m2distill", True)])
+def test_only_methods_whose_first_stage_is_plain_bc_share_it(algo, shares):
+    assert build_method(resolve_config("tabletop_object", algo, 0, "smoke").algo).shares_first_stage is shares
