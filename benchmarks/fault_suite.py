@@ -284,7 +284,7 @@ def changed(before: dict[str, str], folder: Path) -> list[str]:
 
 def unkept(before: dict[str, str], run: Path) -> list[str]:
     """The run's files a fault changed, less a results.json that moved ahead and still reads."""
-    from spread.report.runs import ResultsError, read_results
+    from spread.results import ResultsError, read_results
 
     lost = changed(before, run)
     if "results.json" in lost:  # an evaluation after the last checkpoint writes it (docs/training.md)
@@ -815,7 +815,7 @@ def case_results(suite: Suite, ref: Reference) -> list[Row]:
 
 def results_flip_census(ref: Reference) -> Row:
     """Every single-bit flip of results.json, read as the report reads it (in this process)."""
-    from spread.report.runs import ResultsError, parse_results
+    from spread.results import ResultsError, parse_results
 
     raw = (ref.ws / "run" / "results.json").read_bytes()
 

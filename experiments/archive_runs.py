@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from spread.report.runs import RESULTS_FILE
+from spread.results import RESULTS_FILE
 from spread.sweep import REQUEST_FILE
 
 

@@ -22,7 +22,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from spread.training.checkpoint import atomic_write_json, load_policy_state, stage_policy_dir
+from spread.files import atomic_write_json
+from spread.training.checkpoint import load_policy_state, stage_policy_dir
 from spread.training.config import ConfigError, apply_overrides
 from spread.training.trainer import RunFolderError, Trainer, load_run_config, selection_eval_seed
 

@@ -83,7 +83,8 @@ def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     )
     estimate = demo.announce_estimate(specs, tmp_path / "no_demos")
     steps = -(-50 * demo.WINDOWS_PER_DEMO // 32)  # per pass; 2 tasks x 10 passes
-    train = steps * 10 * (3 * 0.032 + 0.032 + 2 * 0.064 + 0.01)  # stage 0 at 32, stage 1 at 32 or 64
+    # stage 0 once at 32 (the sweep shares it), stage 1 at 32 (Sequential) or 64 (+ SPREAD's teacher)
+    train = steps * 10 * (0.032 + 0.032 + 2 * 0.064 + 0.01)
     assert estimate == pytest.approx(demo.OVERHEAD * train + demo.RECORD_S_PER_DEMO * 100)
     out, err = capsys.readouterr()
     assert f"about {estimate / 60:.0f} min" in out and "spread 0.07 s" in out and not err

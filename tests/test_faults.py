@@ -19,14 +19,9 @@ import numpy as np
 import pytest
 import torch
 
+from spread.files import RunWriteError, atomic_write_json
 from spread.training import run_training
-from spread.training.checkpoint import (
-    CHECKSUMS,
-    CheckpointError,
-    CheckpointStore,
-    RunWriteError,
-    atomic_write_json,
-)
+from spread.training.checkpoint import CHECKSUMS, CheckpointError, CheckpointStore
 
 torch.set_num_threads(1)
 BENCH = "tabletop_object"

@@ -8,11 +8,11 @@ import json
 import warnings
 
 import pytest
-from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable
 
 from spread.algos import build_method
 from spread.training import resolve_config, run_training
 from spread.training.first_stage import FirstStageWarning
+from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable
 
 
 @pytest.fixture(scope="module")

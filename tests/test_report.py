@@ -19,11 +19,10 @@ from matplotlib.container import BarContainer
 
 from spread.report import ResultsError, build_report, load_runs, read_results
 from spread.report.aggregate import algo_keys_read, forgetting_per_step, group_runs, seen_success_per_step
-from spread.report.runs import parse_results
 from spread.report.tables import main_table, to_latex, to_markdown
+from spread.results import MODALITIES, new_results, parse_results
 
 K = 4
-MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
 BASE_CONFIG = {
     "algo": {"rank": 48, "top_fraction": 0.9, "lambda_image": 0.005, "lambda_text": 0.005},
     "train": {"epochs": 5, "batch_size": 32, "seed": 0},
@@ -66,28 +65,27 @@ def synthetic_results(
             matrix[tau, k] = round(float(skill[k] * retention ** (tau - k)), 2)
     curves = [[0.0, round(0.6 * matrix[k, k], 2), matrix[k, k]] for k in range(K)]
     config["train"]["seed"] = seed
-    results = {
-        "schema_version": 1,
-        "status": "complete",
-        "benchmark": benchmark,
-        "algo": algo,
-        "seed": seed,
-        "preset": "quick",
-        "protocol": {"name": "sequential", "n_pretrain": 0},
-        "model_selection": "official",
-        "official": True,
-        "config": config,
-        "task_order": list(range(K)),
-        "tasks": [{"index": k, "name": f"task{k}", "language": f"do task {k}"} for k in range(K)],
-        "success_matrix": [[float(matrix[t, k]) if k <= t else None for k in range(K)] for t in range(K)],
-        "curves": curves,
-        "curve_epochs": [[0, 2, 5]] * K,
-        "metrics": reference_metrics(matrix, curves),
-        "losses": {},
-        "drift": {m: list(0.1 * (1 - retention) * (1 + rng.random(K - 1))) for m in MODALITIES},
-        "timings": {},
-        "versions": {},
-    }
+    results = new_results(
+        benchmark=benchmark,
+        algo=algo,
+        seed=seed,
+        preset="quick",
+        protocol={"name": "sequential", "n_pretrain": 0},
+        model_selection="official",
+        config=config,
+        tasks=[{"index": k, "name": f"task{k}", "language": f"do task {k}"} for k in range(K)],
+        task_order=list(range(K)),
+        stages=[[k] for k in range(K)],
+        versions={},
+    )
+    results.update(
+        status="complete",
+        success_matrix=[[float(matrix[t, k]) if k <= t else None for k in range(K)] for t in range(K)],
+        curves=curves,
+        curve_epochs=[[0, 2, 5]] * K,
+        metrics=reference_metrics(matrix, curves),
+        drift={m: list(0.1 * (1 - retention) * (1 + rng.random(K - 1))) for m in MODALITIES},
+    )
     results.update(fields)
     return results
 

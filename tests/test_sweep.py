@@ -13,6 +13,7 @@ import pytest
 
 from spread import sweep
 from spread.benchmarks import demo_cache_name
+from spread.results import new_results
 from spread.sweep import (
     REQUEST_FILE,
     RunSpec,
@@ -30,24 +31,25 @@ K = 2
 
 
 def fake_results(spec: RunSpec, status: str = "complete") -> dict:
-    rows = [[0.9, None], [0.5, 0.8]] if status == "complete" else [[0.9, None]]
-    return {
-        "schema_version": 1,
-        "status": status,
-        "benchmark": spec.benchmark,
-        "algo": spec.algo,
-        "seed": spec.seed,
-        "preset": spec.preset,
-        "protocol": {"name": "sequential", "n_pretrain": 0},
-        "model_selection": "official",
-        "config": {"algo": {"name": spec.algo}, "overrides": list(spec.overrides), "seed": spec.seed},
-        "task_order": list(range(K)),
-        "tasks": [{"index": k, "name": f"t{k}", "language": f"task {k}"} for k in range(K)],
-        "success_matrix": rows,
-        "curves": [[0.0, 0.9], [0.2, 0.8]],
-        "metrics": {"fwt": 0.6, "nbt": 0.2, "auc": 0.55 + 0.01 * spec.seed},
-        "drift": {},
-    }
+    results = new_results(
+        benchmark=spec.benchmark,
+        algo=spec.algo,
+        seed=spec.seed,
+        preset=spec.preset,
+        protocol={"name": "sequential", "n_pretrain": 0},
+        model_selection="official",
+        config={"algo": {"name": spec.algo}, "overrides": list(spec.overrides), "seed": spec.seed},
+        tasks=[{"index": k, "name": f"t{k}", "language": f"task {k}"} for k in range(K)],
+        task_order=list(range(K)),
+        stages=[[k] for k in range(K)],
+        versions={},
+    )
+    results.update(status=status, curves=[[0.0, 0.9], [0.2, 0.8]], drift={})
+    results["success_matrix"][0][0] = 0.9
+    if status == "complete":
+        results["success_matrix"][1] = [0.5, 0.8]
+        results["metrics"] = {"fwt": 0.6, "nbt": 0.2, "auc": 0.55 + 0.01 * spec.seed}
+    return results
 
 
 class FakeTrainer:

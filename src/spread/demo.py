@@ -156,11 +156,15 @@ def step_seconds(cfg, batch_size: int, teacher: bool, repeats: int = 3) -> float
 
 def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
     """The demo's wall time here: its schedule's steps times a measured step, plus overheads."""
+    from spread.algos import build_method
     from spread.training import resolve_config
 
-    total, step_s = 0.0, {}
+    total, step_s, first_stage_trained = 0.0, {}, False
     for spec in specs:
         cfg = resolve_config(spec.benchmark, spec.algo, spec.seed, spec.preset, list(spec.overrides))
+        shares = build_method(cfg.algo).shares_first_stage  # the sweep trains a shared first stage once
+        train_first = not (shares and first_stage_trained)
+        first_stage_trained |= shares
         replay = spec.algo != "sequential"
         first = step_seconds(cfg, cfg.train.batch_size, teacher=False)
         later = step_seconds(
@@ -170,7 +174,9 @@ def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
         steps_per_pass = -(-cfg.data.n_demos * WINDOWS_PER_DEMO // cfg.train.batch_size)
         n_tasks = cfg.protocol.n_tasks
         first_epochs = cfg.train.first_stage_epochs or cfg.train.n_epochs
-        train = steps_per_pass * (first_epochs * first + (n_tasks - 1) * cfg.train.n_epochs * later)
+        train = steps_per_pass * (
+            first_epochs * first * train_first + (n_tasks - 1) * cfg.train.n_epochs * later
+        )
         total += OVERHEAD * train
         if record and spec is specs[0]:
             total += RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from spread.results import RESULTS_FILE, ResultsError, read_results
+
 REQUEST_FILE = "sweep_request.json"  # what the sweep asked of a run folder, to recognise it again
 DEFAULT_TAG = "default"
 MAX_TAG_LENGTH = 80
@@ -275,7 +277,7 @@ def grid_from_settings(settings: dict[str, Any]) -> list[RunSpec]:
 def run_state(spec: RunSpec, out: Path) -> str:
     """ "complete" (same request, results complete), "resume" (started), "new", or "conflict"."""
     run_dir = spec.run_dir(out)
-    request_path, results_path = run_dir / REQUEST_FILE, run_dir / "results.json"
+    request_path, results_path = run_dir / REQUEST_FILE, run_dir / RESULTS_FILE
     if request_path.exists():
         try:
             recorded = json.loads(request_path.read_text())
@@ -286,13 +288,13 @@ def run_state(spec: RunSpec, out: Path) -> str:
     if not results_path.exists():
         return "resume" if request_path.exists() else "new"
     try:
-        results = json.loads(results_path.read_text())
-    except json.JSONDecodeError:
-        return "resume"  # a torn write; the trainer rewrites it
-    same = all(results.get(k) == v for k, v in spec.request().items() if k != "overrides")
+        results = read_results(results_path)
+    except ResultsError:
+        return "resume"  # a torn or damaged file; the trainer rebuilds it from its checkpoint
+    same = all(getattr(results, k) == v for k, v in spec.request().items() if k != "overrides")
     if not same:
         return "conflict"
-    return "complete" if results.get("status") == "complete" else "resume"
+    return "complete" if results.complete else "resume"
 
 
 RunFn = Callable[[RunSpec, Path, bool], Any]
@@ -385,8 +387,11 @@ def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int 
         return Outcome(
             spec, "failed", time.perf_counter() - start, f"{detail} (traceback: {run_dir}/sweep_error.txt)"
         )
-    results = run_dir / "results.json"
-    status = json.loads(results.read_text()).get("status") if results.exists() else None
+    results = run_dir / RESULTS_FILE
+    try:
+        status = read_results(results).status
+    except ResultsError:
+        status = None
     if status != "complete":
         return Outcome(spec, "failed", time.perf_counter() - start, f"finished without a complete {results}")
     return Outcome(spec, "complete", time.perf_counter() - start)

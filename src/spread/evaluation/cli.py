@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 1
+EVAL_SCHEMA_VERSION = 1
 # derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
 OTHER_TASK_STREAM = 3
 
@@ -398,7 +398,8 @@ def run(args: argparse.Namespace) -> int:
 
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
-    from spread.training.checkpoint import atomic_write_json, load_policy
+    from spread.files import atomic_write_json
+    from spread.training.checkpoint import load_policy
     from spread.training.trainer import resolve_device, versions
 
     started = time.perf_counter()
@@ -429,7 +430,7 @@ def run(args: argparse.Namespace) -> int:
             "max_steps": plan.max_steps,
         }
         record = {
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": EVAL_SCHEMA_VERSION,
             "status": "running",
             "benchmark": bench.name,
             "policy": str(saved.folder.resolve()),

@@ -5,6 +5,7 @@ validate results.json files (docs/architecture.md, schema_version 1).
 """
 
 from spread.report.build import Report, build_report
-from spread.report.runs import ResultsError, RunResult, load_runs, read_results
+from spread.report.runs import load_runs
+from spread.results import ResultsError, RunResult, read_results
 
 __all__ = ["Report", "ResultsError", "RunResult", "build_report", "load_runs", "read_results"]

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from spread.metrics import aggregate_metrics, mean_stderr
-from spread.report.runs import METRIC_NAMES, Protocol, RunResult
+from spread.results import METRIC_NAMES, Protocol, RunResult
 
 # Config keys that never make two runs different methods: the seed is what we average over;
 # paths, devices, parallelism and logging do not change the learning problem.

@@ -10,8 +10,9 @@ from pathlib import Path
 
 from spread.report.aggregate import ReportGroup, group_runs
 from spread.report.figures import group_figures
-from spread.report.runs import LoadedRuns, ResultsError, load_runs
+from spread.report.runs import LoadedRuns, load_runs
 from spread.report.tables import Table, ablation_tables, main_table, to_latex, to_markdown
+from spread.results import ResultsError
 
 
 @dataclass

@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from spread.cli import debug_enabled
     from spread.report.build import build_report
-    from spread.report.runs import ResultsError
+    from spread.results import ResultsError
 
     with warnings.catch_warnings():
         warnings.simplefilter("always")

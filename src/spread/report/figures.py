@@ -28,8 +28,8 @@ from spread.report.aggregate import (  # noqa: E402
     per_task_metric,
     seen_success_per_step,
 )
-from spread.report.runs import METRIC_NAMES, RunResult  # noqa: E402
 from spread.report.tables import ablation_row_label  # noqa: E402
+from spread.results import METRIC_NAMES, RunResult  # noqa: E402
 
 DRIFT_MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
 MODALITY_NAMES = {

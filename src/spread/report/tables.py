@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 from spread.report.aggregate import ReportGroup, Variant, comparable_config, method_name, method_sort_key
-from spread.report.runs import METRIC_NAMES
+from spread.results import METRIC_NAMES
 
 HIGHER_IS_BETTER = {"fwt": True, "nbt": False, "auc": True}
 ARROWS = {True: "↑", False: "↓"}

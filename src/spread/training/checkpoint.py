@@ -21,10 +21,7 @@ A write that fails (a full disk, a read-only folder) removes its temporary file 
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import json
-import os
 import re
 import shutil
 import warnings
@@ -34,6 +31,8 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+
+from spread.files import atomic_write_json, make_dir, sha256_file, write_atomic
 
 _TREE_KEY = "spread_tree"
 CHECKSUMS = "checksums.json"
@@ -46,80 +45,6 @@ class CheckpointError(RuntimeError):
 
 class CheckpointWarning(UserWarning):
     """A checkpoint that does not load and was passed over for the one before it."""
-
-
-class RunWriteError(OSError):
-    """A run file that cannot be written (a full disk, a read-only folder); names the file."""
-
-    def __init__(self, path: Path | str, code: int):
-        super().__init__(code, os.strerror(code), str(path))
-
-    def __str__(self) -> str:
-        return (
-            f"cannot write {self.filename}: {self.strerror}; what was written before is intact, and the "
-            "same command resumes once it can write there"
-        )
-
-    def __reduce__(self):
-        return (type(self), (self.filename, self.errno))
-
-
-def _os_error_code(exc: BaseException) -> int | None:
-    """The errno of a failed write: an OSError's, or the one safetensors puts in its message."""
-    if isinstance(exc, OSError):
-        return exc.errno
-    found = re.search(r"os error (\d+)", str(exc)) if type(exc).__name__ == "SafetensorError" else None
-    return int(found.group(1)) if found else None
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (the new name survives a power cut, not only a kill)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms that cannot open a directory
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - file systems that refuse fsync on a directory
-        pass
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, write) -> None:
-    """``write(tmp)``, fsync, rename onto ``path``; on any failure the temporary file is removed."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):  # on a full disk it would hold the space the next try needs
-            tmp.unlink()
-        code = _os_error_code(exc)
-        if code is None or isinstance(exc, RunWriteError):
-            raise
-        raise RunWriteError(path, code) from exc
-    _fsync_dir(path.parent)
-
-
-def _make_dir(folder: Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        if exc.errno is None:
-            raise
-        raise RunWriteError(folder, exc.errno) from exc
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    _write_atomic(path, lambda tmp: Path(tmp).write_bytes(data))
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
 
 
 def _encode(node: Any, tensors: dict[str, torch.Tensor]) -> Any:
@@ -162,7 +87,7 @@ def save_tree(path: Path, tree: Any) -> None:
     """Store a nested state atomically as one safetensors file."""
     tensors: dict[str, torch.Tensor] = {}
     metadata = {_TREE_KEY: json.dumps(_encode(tree, tensors))}
-    _write_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+    write_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
 
 
 def load_tree(path: Path) -> Any:
@@ -197,9 +122,9 @@ def saved_policy_stages(run_dir: Path) -> list[int]:
 def save_policy(folder: Path, policy: torch.nn.Module) -> None:
     """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically."""
     folder = Path(folder)
-    _make_dir(folder)
+    make_dir(folder)
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    _write_atomic(folder / "model.safetensors", lambda tmp: save_file(state, str(tmp)))
+    write_atomic(folder / "model.safetensors", lambda tmp: save_file(state, str(tmp)))
     atomic_write_json(folder / "config.json", policy.config.to_dict())
 
 
@@ -226,11 +151,6 @@ def load_policy(folder: Path, device: str | torch.device = "cpu"):
 
 
 _FOLDER = re.compile(r"^ckpt_(\d+)$")
-
-
-def sha256_file(path: Path) -> str:
-    with open(path, "rb") as handle:
-        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def _verify_checksums(folder: Path) -> None:
@@ -264,7 +184,7 @@ class CheckpointStore:
         self._loaded: int | None = None  # the number load_latest fell back to, when it did
 
     def save(self, policy: torch.nn.Module, training_state: Any) -> Path:
-        _make_dir(self.root)
+        make_dir(self.root)
         if self._loaded is not None:
             latest = self._loaded
         else:

@@ -23,13 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import spread
-from spread.training.checkpoint import (
-    CheckpointError,
-    atomic_write_json,
-    load_tree,
-    save_tree,
-    sha256_file,
-)
+from spread.files import atomic_write_json, sha256_file
+from spread.training.checkpoint import CheckpointError, load_tree, save_tree
 
 # what a first stage writes into results.json (its curves, losses, audit and timings)
 SHARED_RESULT_KEYS = ("curves", "curve_epochs", "losses", "audit", "timings")

@@ -42,9 +42,11 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
+from spread.files import atomic_write_json
 from spread.losses import trusted_inputs
+from spread.results import RESULTS_FILE, new_results, write_results
 from spread.training.audit import GradientAudit
-from spread.training.checkpoint import CheckpointStore, atomic_write_json, save_policy, stage_policy_dir
+from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
 from spread.training.first_stage import (
     SHARED_RESULT_KEYS,
@@ -55,7 +57,6 @@ from spread.training.first_stage import (
 from spread.training.run_lock import RunLock
 from spread.training.schedule import TaskSchedule
 
-SCHEMA_VERSION = 1
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
 
 
@@ -458,45 +459,25 @@ class Trainer:
     # -- results ----------------------------------------------------------------------------
     def _new_results(self) -> dict:
         cfg = self.cfg
-        k = len(self.task_order)
-        tasks = [self.bench.task(i) for i in self.task_order]
-        return {
-            "schema_version": SCHEMA_VERSION,
-            "status": "running",
-            "benchmark": cfg.benchmark,
-            "algo": cfg.algo.name,
-            "seed": cfg.seed,
-            "preset": cfg.preset,
-            "protocol": {"name": cfg.protocol.name, "n_pretrain": cfg.protocol.n_pretrain},
-            "model_selection": cfg.eval.model_selection,
-            "official": cfg.eval.model_selection == "official",
-            # each evaluation episode draws its actions from its own stream (PolicyRunner's seed);
-            # runs without this key drew from one stream shared across episodes (before 2026-12-15)
-            "eval_action_draws": "per_episode",
-            "config": cfg.to_dict(),
-            "task_order": list(self.task_order),
-            "tasks": [{"index": t.index, "name": t.name, "language": t.language} for t in tasks],
-            "stages": [list(s) for s in self.stages],
-            "success_matrix": [[None] * k for _ in range(k)],
-            "curves": [[] for _ in range(k)],
-            "curve_epochs": [[] for _ in range(k)],
-            "best_epochs": [None] * k,
-            "metrics": None,
-            "losses": {},
-            "drift": {m: [] for m in ("agentview", "eye_in_hand", "language", "joint", "gripper")},
-            "timings": {
-                "train_s": 0.0,
-                "eval_s": 0.0,
-                "data_wait_s": 0.0,
-                "augment_s": 0.0,
-                "steps": 0,
-                "stages": [],
-            },
-            "versions": versions(),
-        }
+        return new_results(
+            benchmark=cfg.benchmark,
+            algo=cfg.algo.name,
+            seed=cfg.seed,
+            preset=cfg.preset,
+            protocol={"name": cfg.protocol.name, "n_pretrain": cfg.protocol.n_pretrain},
+            model_selection=cfg.eval.model_selection,
+            config=cfg.to_dict(),
+            tasks=[
+                {"index": t.index, "name": t.name, "language": t.language}
+                for t in (self.bench.task(i) for i in self.task_order)
+            ],
+            task_order=self.task_order,
+            stages=self.stages,
+            versions=versions(),
+        )
 
     def write_results(self) -> None:
-        atomic_write_json(self.out / "results.json", self.results)
+        write_results(self.out / RESULTS_FILE, self.results)
 
     # -- evaluation -------------------------------------------------------------------------
     def evaluate_task(self, policy, position: int, stage: int, selection: bool, seed: int) -> float:

@@ -1,0 +1,95 @@
+"""Files that are either whole or absent: atomic writes that name what they could not write.
+
+Every file is written to a temporary name, fsynced and ``os.replace``d, and its folder fsynced,
+so a kill at any moment leaves the previous version intact. A write that fails (a full disk, a
+read-only folder) removes its temporary file and raises ``RunWriteError`` naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+
+class RunWriteError(OSError):
+    """A run file that cannot be written (a full disk, a read-only folder); names the file."""
+
+    def __init__(self, path: Path | str, code: int):
+        super().__init__(code, os.strerror(code), str(path))
+
+    def __str__(self) -> str:
+        return (
+            f"cannot write {self.filename}: {self.strerror}; what was written before is intact, and the "
+            "same command resumes once it can write there"
+        )
+
+    def __reduce__(self):
+        return (type(self), (self.filename, self.errno))
+
+
+def _os_error_code(exc: BaseException) -> int | None:
+    """The errno of a failed write: an OSError's, or the one safetensors puts in its message."""
+    if isinstance(exc, OSError):
+        return exc.errno
+    found = re.search(r"os error (\d+)", str(exc)) if type(exc).__name__ == "SafetensorError" else None
+    return int(found.group(1)) if found else None
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (the new name survives a power cut, not only a kill)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms that cannot open a directory
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems that refuse fsync on a directory
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, write) -> None:
+    """``write(tmp)``, fsync, rename onto ``path``; on any failure the temporary file is removed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):  # on a full disk it would hold the space the next try needs
+            tmp.unlink()
+        code = _os_error_code(exc)
+        if code is None or isinstance(exc, RunWriteError):
+            raise
+        raise RunWriteError(path, code) from exc
+    _fsync_dir(path.parent)
+
+
+def make_dir(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise RunWriteError(folder, exc.errno) from exc
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    write_atomic(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+
+
+def sha256_file(path: Path) -> str:
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
