@@ -20,7 +20,7 @@ from matplotlib.container import BarContainer
 from spread.report import ResultsError, build_report, load_runs, read_results
 from spread.report.aggregate import algo_keys_read, forgetting_per_step, group_runs, seen_success_per_step
 from spread.report.tables import main_table, to_latex, to_markdown
-from spread.results import MODALITIES, new_results, parse_results
+from spread.results import MODALITIES, new_results, parse_results, write_results
 
 K = 4
 BASE_CONFIG = {
@@ -442,3 +442,15 @@ def test_an_audited_run_gets_its_gradient_audit_figure(tmp_path: Path, monkeypat
     )
     report = build_report([root], tmp_path / "report")
     assert any(p.name == "audit_tabletop_object_spread_seed0.png" for g in report.groups for p in g.files)
+
+
+def test_write_results_refuses_what_it_could_not_read_back_and_keeps_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "results.json"
+    good = synthetic_results("er", 0)
+    write_results(path, good)
+    assert read_results(path).algo == "er"
+    bad = copy.deepcopy(good)
+    bad["success_matrix"][1][0] = 1.5
+    with pytest.raises(ResultsError, match=r"success_matrix\[1\]\[0\]"):
+        write_results(path, bad)
+    assert json.loads(path.read_text()) == good  # the file on disk is the last good one
