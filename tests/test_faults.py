@@ -221,6 +221,8 @@ def test_project_errors_reach_the_cli_user_as_one_line(finished_run, demo_dir, t
     assert len(errors) == 1 and errors[0].startswith("spread train: error: ") and "delete" in errors[0], err
     with pytest.raises(CheckpointError):  # --debug: the traceback instead
         main(["--debug", *train_argv(out, demo_dir)])
+    with pytest.raises(CheckpointError):  # after the command as well
+        main([*train_argv(out, demo_dir), "--debug"])
     monkeypatch.setenv("SPREAD_DEBUG", "1")
     with pytest.raises(CheckpointError):
         main(train_argv(out, demo_dir))

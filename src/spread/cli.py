@@ -6,7 +6,7 @@ Each sub-command lives in the module that owns it and exposes ``add_arguments(pa
 
 The project's own errors (every exception class defined in a ``spread`` module: ConfigError,
 CheckpointError, DemoFileError, RunLockError, ...) reach the user as one line,
-``spread <cmd>: error: <message>``, and exit status 2; ``spread --debug <cmd>`` or
+``spread <cmd>: error: <message>``, and exit status 2; ``--debug`` (before or after the command) or
 ``SPREAD_DEBUG=1`` shows the traceback instead. So does a disk that is full, read-only or not ours
 to write (an OSError such as ENOSPC or EROFS): the user's to fix, not a bug. Any other exception is a
 bug and keeps its traceback.
@@ -31,6 +31,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("spread.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in sequence"),
     "smoke": ("spread.smoke", "a few-second check that the installation works"),
 }
+
+
+DEBUG_HELP = "show tracebacks instead of one-line errors (or SPREAD_DEBUG=1)"
 
 
 def debug_enabled() -> bool:
@@ -66,9 +69,7 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="spread", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="store_true", help="print the version and exit")
-    parser.add_argument(
-        "--debug", action="store_true", help="show tracebacks instead of one-line errors (or SPREAD_DEBUG=1)"
-    )
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_module, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -97,7 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(module_name)
     sub_parser = argparse.ArgumentParser(prog=f"spread {name}", description=help_text)
     module.add_arguments(sub_parser)
+    sub_parser.add_argument(  # after the command too: `spread train ... --debug`
+        "--debug", action="store_true", help=DEBUG_HELP
+    )
     args = sub_parser.parse_args(rest)
+    debug = debug or args.debug
     previous_debug, previous_format = os.environ.get("SPREAD_DEBUG"), warnings.formatwarning
     if debug:  # for the command's own error handling and the processes it starts, too
         os.environ["SPREAD_DEBUG"] = "1"
