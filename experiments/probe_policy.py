@@ -223,7 +223,7 @@ def bn_draws(stage: int, n_draws: int, results: dict, cfg, bench, policy, norms,
         trainer.ctx.stage = stage
 
         def stage_pass():  # the stage's training batches, forward only
-            for batch in trainer._stage_batches():
+            for batch in trainer.stage_batches():
                 policy(batch)
 
         def clean_pass():
@@ -259,7 +259,7 @@ def data_pipeline(cfg):
     cfg.log.progress = cfg.log.tensorboard = cfg.log.wandb = False
     with tempfile.TemporaryDirectory() as scratch:
         trainer = Trainer(cfg, Path(scratch) / "run")
-        trainer._build()
+        trainer.build()
         yield trainer
 
 
@@ -345,7 +345,7 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
             sums = {other: dict.fromkeys(names, 0.0) for other in others}
             norms, shifts, count = dict.fromkeys(names, 0.0), dict.fromkeys(others, 0.0), 0
             trainer.ctx.stage = next(s for s, tasks in enumerate(results["stages"]) if own in tasks)
-            for batch in trainer._stage_batches():
+            for batch in trainer.stage_batches():
                 base, base_mean = tokens_and_mean(batch)  # once per batch, whatever the other instructions
                 for name in names:
                     norms[name] += base[name].square().sum().item()

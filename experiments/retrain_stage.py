@@ -59,17 +59,17 @@ def main() -> None:
 
     try:
         trainer = Trainer(cfg, args.out)
-        trainer._build()  # the run's data, policy, streams and method, without starting a run
+        trainer.build()  # the run's data, policy, streams and method, without starting a run
     except (ConfigError, RunFolderError) as error:
         parser.error(str(error))
-    trainer.results = trainer._new_results()
+    trainer.results = trainer.fresh_results()
     if not 0 <= args.stage < len(trainer.stages) or len(trainer.stages[args.stage]) != 1:
         parser.error(f"stage {args.stage} is not a one-task stage of this run ({len(trainer.stages)} stages)")
     (position,) = trainer.stages[args.stage]
     if args.stage > 0:
         trainer.policy.load_state_dict(load_policy_state(start))
     trainer.ctx.stage = args.stage
-    optimizer, schedule = trainer._make_optimizer(cfg.train.n_epochs, fresh_policy=args.stage == 0)
+    optimizer, schedule = trainer.make_optimizer(cfg.train.n_epochs, fresh_policy=args.stage == 0)
     trainer.method.start_task(trainer.ctx)
     eval_seed = selection_eval_seed(run_seed, position, args.stage, cfg.train.n_epochs)
     scores = {"run": str(args.run_dir), "stage": args.stage, "seed": cfg.seed, "overrides": args.overrides,

@@ -299,34 +299,48 @@ def test_packnet_prunes_and_keeps_old_weights_fixed():
     assert method.eval_policy(policy, 1, ctx) is policy
 
 
-def test_method_state_round_trips():
-    for algo in ("er", "ewc", "packnet", "spread"):
-        _, method, _, _ = run_two_stages(algo)
-        state = method.state_dict()
-        _, _, fresh, ctx2 = make_setup(algo)
-        fresh.load_state_dict(state, ctx2)
-        assert fresh.state_dict().keys() == state.keys()
+def _same_tree(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.shape == b.shape and torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same_tree(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return isinstance(b, list | tuple) and len(a) == len(b) and all(map(_same_tree, a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("algo", ["er", "ewc", "packnet", "spread"])
+def test_method_state_round_trips(algo):
+    policy, method, ctx, _ = run_two_stages(algo)
+    state = method.state_dict()
+    _, fresh_policy, fresh, ctx2 = make_setup(algo)
+    fresh_policy.load_state_dict(policy.state_dict())
+    ctx2.stage = ctx.stage
+    fresh.load_state_dict(state, ctx2)
+    assert _same_tree(fresh.state_dict(), state)
+    # and it acts the same: the next stage's batch and loss terms are those of the original
+    torch.manual_seed(3)
+    batch = fresh.extend_batch(ctx2.task_datasets[1][0].gather(torch.arange(3)), ctx2)
+    torch.manual_seed(3)
+    expected = method.extend_batch(ctx.task_datasets[1][0].gather(torch.arange(3)), ctx)
+    assert _same_tree(batch, expected)
+    policy_batch = to_policy_batch(batch, "cpu")
+    policy.eval(), fresh_policy.eval()
+    torch.manual_seed(4)
+    got = fresh.loss_terms(policy_batch, fresh_policy(policy_batch), ctx2)
+    torch.manual_seed(4)
+    want = method.loss_terms(policy_batch, policy(policy_batch), ctx)
+    assert got.keys() == want.keys()
+    assert all(torch.allclose(got[k], want[k]) for k in want), {k: (got[k], want[k]) for k in want}
+
+
+def test_an_unknown_method_is_refused():
     with pytest.raises(ValueError, match="unknown method 'nope'"):
         cfg = make_preset("smoke", "tabletop_object", "er")
         cfg.algo.name = "nope"
         build_method(cfg.algo)
-
-
-def test_the_training_step_learns():
-    _, policy, method, ctx = make_setup("sequential")
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=3e-3)
-    batch = batches_of(ctx, n=1, size=6)[0]
-    policy.eval()  # no dropout: a clean before/after comparison on the same batch
-    with torch.no_grad():
-        before = -policy(batch).dist.log_prob(batch["actions"]).mean()
-    for _ in range(30):
-        loss = -policy(batch).dist.log_prob(batch["actions"]).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    with torch.no_grad():
-        after = -policy(batch).dist.log_prob(batch["actions"]).mean()
-    assert after < before - 1.0
 
 
 def test_every_module_of_the_algos_package_is_a_registered_method():

@@ -242,7 +242,7 @@ def stop_after_steps(monkeypatch, n_steps: int, signum=signal.SIGTERM):
     """Make the trainer see a stop request (as its signal handler sets it) after ``n_steps`` steps."""
     from spread.training.trainer import Trainer
 
-    build = Trainer._build
+    build = Trainer.build
 
     def build_then_count(self):
         build(self)
@@ -256,7 +256,7 @@ def stop_after_steps(monkeypatch, n_steps: int, signum=signal.SIGTERM):
 
         self.forward = lambda batch: forward(batch) if torch.is_grad_enabled() else policy(batch)
 
-    monkeypatch.setattr(Trainer, "_build", build_then_count)
+    monkeypatch.setattr(Trainer, "build", build_then_count)
 
 
 def test_a_signal_stops_at_a_step_boundary_and_the_same_command_resumes(demo_dir, tmp_path, monkeypatch):
@@ -312,7 +312,7 @@ def test_a_nan_gradient_stops_before_the_step_and_keeps_the_checkpoint_finite(
     from spread.training.checkpoint import CheckpointStore
     from spread.training.trainer import NonFiniteLossError, Trainer
 
-    build = Trainer._build
+    build = Trainer.build
 
     def build_with_nan_gradient(self):
         build(self)
@@ -326,7 +326,7 @@ def test_a_nan_gradient_stops_before_the_step_and_keeps_the_checkpoint_finite(
 
         self.forward = forward
 
-    monkeypatch.setattr(Trainer, "_build", build_with_nan_gradient)
+    monkeypatch.setattr(Trainer, "build", build_with_nan_gradient)
     out = tmp_path / "nan"
     with pytest.raises(NonFiniteLossError, match=r"gradient norm is nan at step 0 \(stage 0.*loss terms bc "):
         run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])

@@ -112,6 +112,11 @@ def test_reset_without_pin_is_seeded(benches):
     a = env.get_state()
     env.reset(seed=5)
     np.testing.assert_array_equal(env.get_state(), a)
+    others = []
+    for seed in (6, 7, 8):  # and the seed decides it: an env that ignored it would pass the above
+        env.reset(seed=seed)
+        others.append(env.get_state())
+    assert all(not np.array_equal(state, a) for state in others)
     env.close()
 
 

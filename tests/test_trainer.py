@@ -296,7 +296,7 @@ def test_packnet_keeps_its_finetuned_policy_and_schedules_the_finetuning(tmp_pat
         return 0.0
 
     monkeypatch.setattr(Trainer, "_selection_eval", tied_scores)
-    real_finetune, real_optimizer = Trainer._finetune, Trainer._make_optimizer
+    real_finetune, real_optimizer = Trainer._finetune, Trainer.make_optimizer
 
     def finetune(self, n_epochs):
         pruned = {k: v.clone() for k, v in self.policy.state_dict().items()}
@@ -308,7 +308,7 @@ def test_packnet_keeps_its_finetuned_policy_and_schedules_the_finetuning(tmp_pat
         return real_optimizer(self, n_epochs, fresh_policy)
 
     monkeypatch.setattr(Trainer, "_finetune", finetune)
-    monkeypatch.setattr(Trainer, "_make_optimizer", make_optimizer)
+    monkeypatch.setattr(Trainer, "make_optimizer", make_optimizer)
     overrides = ["train.n_epochs=3", "algo.post_prune_epochs=2", "eval.every=5", "protocol.n_tasks=1"]
     smoke("packnet", tmp_path / "run", demo_dir, *overrides)
     assert calls == [(0, 0, 0), (0, 3, 0), (0, 2, 1)]  # each phase's last epoch is evaluated
@@ -367,3 +367,28 @@ def test_long_preset_is_quick_over_the_whole_stream():
     assert long.protocol.n_tasks == 0 and quick.protocol.n_tasks == 3
     assert (long.algo.n_memories, long.train.first_stage_epochs, long.train.n_epochs) == (500, 25, 5)
     assert (long.policy.size, long.data.image_size, long.train.lr) == (quick.policy.size, 32, quick.train.lr)
+
+
+def test_the_trainers_step_learns_a_batch(tmp_path, demo_dir):
+    """Trainer.train_step (clipping, schedule, guard, the method's hooks) lowers the BC loss of a batch."""
+    from spread.training.trainer import FiniteGuard
+
+    cfg = resolve_config(BENCH, "sequential", 0, "smoke", [f"data.demo_dir={demo_dir}", "train.lr=3e-3"])
+    trainer = Trainer(cfg, tmp_path / "run")
+    trainer.build()
+    batch = next(iter(trainer.stage_batches()))
+    optimizer, schedule = trainer.make_optimizer(1, fresh_policy=True)
+    guard = FiniteGuard(trainer.device)
+
+    def bc_loss() -> float:
+        trainer.policy.eval()  # no dropout: a clean before/after comparison on the same batch
+        with torch.no_grad():
+            loss = -trainer.policy(batch).dist.log_prob(batch["actions"]).mean()
+        trainer.policy.train()
+        return float(loss)
+
+    before = bc_loss()
+    for epoch in range(1, 31):
+        terms, total = trainer.train_step(batch, optimizer, schedule, guard, check=True, epoch=epoch)
+    assert set(terms) == {"bc"} and torch.equal(total, terms["bc"])
+    assert bc_loss() < before - 1.0

@@ -414,7 +414,9 @@ class Trainer:
         self.gripper_dim = int(first.frames["gripper_states"].shape[-1])
         self.text_dim = int(embeddings.shape[-1])
 
-    def _build(self) -> None:
+    def build(self) -> None:
+        """The run's data, policy, method, streams and checkpoint store, seeded: what ``run()`` sets
+        up before it trains, and what a tool that inspects a run (experiments/) needs."""
         from spread.models import ResNetTPolicy
 
         cfg = self.cfg
@@ -440,7 +442,7 @@ class Trainer:
         self.ctx = TrainContext(policy=self.policy, algo=cfg.algo, device=self.device, seed=cfg.seed)
         self.ctx.task_datasets = [[self.task_datasets[k] for k in stage] for stage in self.stages]
         self.ctx.finetune = self._finetune
-        self.ctx.stage_batches = self._stage_batches
+        self.ctx.stage_batches = self.stage_batches
         self.store = CheckpointStore(self.out / "checkpoints")
         probe_ds = self.stage_dataset(0)
         generator = torch.Generator().manual_seed(cfg.seed + 3)
@@ -457,7 +459,8 @@ class Trainer:
         return self._stage_cache[stage]
 
     # -- results ----------------------------------------------------------------------------
-    def _new_results(self) -> dict:
+    def fresh_results(self) -> dict:
+        """This run's results before it has learnt anything (spread.results.new_results)."""
         cfg = self.cfg
         return new_results(
             benchmark=cfg.benchmark,
@@ -526,7 +529,7 @@ class Trainer:
         return float(np.mean(scores))
 
     # -- one epoch --------------------------------------------------------------------------
-    def _stage_batches(self):
+    def stage_batches(self):
         """One pass of policy-ready, augmented batches of the current stage (no replay)."""
         dataset = self.stage_dataset(self.ctx.stage)
         self.stream.n_windows = len(dataset)
@@ -668,10 +671,11 @@ class Trainer:
         """
         self._train_mode()
         with autocast_context(self.cfg, self.device):
-            for batch in self._stage_batches():
+            for batch in self.stage_batches():
                 self.forward(batch)
 
-    def _make_optimizer(self, n_epochs: int, fresh_policy: bool = False):
+    def make_optimizer(self, n_epochs: int, fresh_policy: bool = False):
+        """A stage's AdamW and its lr schedule over ``n_epochs`` (warm-up unless a fresh first policy)."""
         t = self.cfg.train
         optimizer = torch.optim.AdamW(self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay)
         warmup = 0 if (fresh_policy and not t.warmup_first_stage) else t.warmup_steps
@@ -685,7 +689,7 @@ class Trainer:
         schedule spans the finetuning's own epochs.
         """
         stage = self.ctx.stage
-        optimizer, schedule = self._make_optimizer(n_epochs)
+        optimizer, schedule = self.make_optimizer(n_epochs)
         best_score, best_state = -1.0, None
         for epoch in range(1, n_epochs + 1):
             self.train_epoch(optimizer, schedule, epoch)
@@ -753,8 +757,8 @@ class Trainer:
 
     def _run(self) -> dict:
         started = time.perf_counter()
-        self._build()
-        self.results = self._new_results()
+        self.build()
+        self.results = self.fresh_results()
         self.probe_latents = None
         state = self._restore()
         if self.results["status"] == "complete":
@@ -786,7 +790,7 @@ class Trainer:
     def _run_stage(self, stage: int, progress: dict | None, state: dict | None) -> None:
         cfg = self.cfg
         n_epochs = (cfg.train.first_stage_epochs if stage == 0 else 0) or cfg.train.n_epochs
-        optimizer, schedule = self._make_optimizer(n_epochs, fresh_policy=stage == 0)
+        optimizer, schedule = self.make_optimizer(n_epochs, fresh_policy=stage == 0)
         stage_start = time.perf_counter()
         if stage == 0 and progress is None and self._load_first_stage():
             return
