@@ -31,7 +31,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-PRESET_NAMES = ("paper", "quick", "long", "smoke")
 PROTOCOL_NAMES = ("sequential", "pretrain-then-sequential")
 
 
@@ -211,15 +210,90 @@ def _apply_paper_weights(cfg: RunConfig) -> None:
         _set_distillation_weights(cfg, *PAPER_WEIGHTS[suite])
 
 
-def _make_long(cfg: RunConfig) -> None:
-    """``quick`` over the whole 10-task stream with a LIBERO-proportioned memory (docs/training.md)."""
-    cfg.protocol.n_tasks = 0  # every task of the suite, LIBERO's stream length
-    # LIBERO keeps 1000 windows of a task's ~5,000-15,000; a tabletop task has ~3,700 (50 demos)
-    cfg.algo.n_memories = 500
-    # a first task from scratch needs ~20 passes (0.85 at 20-25 on tabletop_spatial), a later one
-    # starts from a trained policy and reached 0.85-0.9 after 5 (diag21): the CPU budget goes there
-    cfg.train.first_stage_epochs = 25
-    cfg.train.n_epochs = 5
+# Presets as data: dotted keys set over the dataclass defaults (LIBERO's and the paper's, which
+# are `paper`). Why each value: docs/training.md ("Presets and configuration keys", "How quick was
+# sized"), where the measurements behind them are.
+_QUICK: dict[str, Any] = {
+    "data.image_size": 32,
+    "data.seq_len": 4,
+    "policy.size": "small",
+    "policy.eval_noise": "low",  # robomimic's low-noise evaluation
+    "policy.text_norm": "suite",  # left/right-of-the-plate embed 0.997 alike
+    "algo.rank": 24,
+    "algo.n_memories": 200,
+    # the paper's OBJECT weights on every suite: its SPATIAL / GOAL ones were tuned on LIBERO's features
+    "algo.lambda_policy": PAPER_WEIGHTS["object"][0],
+    "algo.lambda_image": PAPER_WEIGHTS["object"][1],
+    "algo.lambda_text": PAPER_WEIGHTS["object"][1],
+    "algo.lambda_extra": PAPER_WEIGHTS["object"][1],
+    "algo.ewc_lambda": 5000.0,  # LIBERO's 50000 learnt nothing new here
+    "algo.post_prune_epochs": 3,
+    "train.n_epochs": 25,
+    "train.lr": 3e-3,
+    "train.lr_min": 3e-4,
+    "train.warmup_steps": 100,  # every task after the first
+    "train.translation": 4,  # of 32 px (LIBERO: 8 of 128)
+    "eval.every": 5,
+    "eval.n_episodes": 20,  # LIBERO's
+    "eval.max_steps": 0,
+    "eval.heldout_episodes": 5,
+    "eval.n_envs": 20,  # one worker per episode
+    "protocol.n_tasks": 3,
+}
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": _QUICK,
+    # the whole 10-task stream, a LIBERO-proportioned memory (1000 of a LIBERO task's ~5,000-15,000
+    # windows; a tabletop task has ~3,700), the CPU budget spent on the fresh first task
+    "long": {
+        **_QUICK,
+        "protocol.n_tasks": 0,
+        "algo.n_memories": 500,
+        "train.first_stage_epochs": 25,
+        "train.n_epochs": 5,
+    },
+    # every stage once, in seconds
+    "smoke": {
+        "data.n_demos": 2,
+        "data.image_size": 32,
+        "data.seq_len": 4,
+        "policy.size": "tiny",
+        "algo.rank": 4,
+        "algo.n_memories": 8,
+        "algo.replay_batch_size": 4,
+        "algo.post_prune_epochs": 1,
+        "algo.policy_samples": 4,
+        "train.n_epochs": 1,
+        "train.batch_size": 4,
+        "train.max_steps_per_epoch": 2,
+        "eval.every": 1,
+        "eval.n_episodes": 2,
+        "eval.max_steps": 10,
+        "eval.n_envs": 0,
+        "eval.heldout_episodes": 1,
+        "protocol.n_tasks": 2,
+        "log.tensorboard": False,
+        "log.progress": False,
+    },
+}
+PRESET_NAMES = tuple(PRESETS)
+# per method, under every preset
+METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
+    "multitask": {"eval.keep": "last"},  # LIBERO's multitask.yaml: no model selection
+}
+
+
+def set_key(cfg: RunConfig, key: str, value: Any) -> None:
+    """Set dotted ``key`` (a typed value, not text) on ``cfg``; an unknown key is a ConfigError."""
+    *sections, leaf = key.split(".")
+    target: Any = cfg
+    for part in sections:
+        if not dataclasses.is_dataclass(target) or part not in _sections_of(target):
+            raise _unknown_key(key, cfg)
+        target = getattr(target, part)
+    if not dataclasses.is_dataclass(target) or leaf not in _sections_of(target):
+        raise _unknown_key(key, cfg)
+    setattr(target, leaf, value)
 
 
 def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunConfig:
@@ -229,79 +303,8 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
     cfg = RunConfig(benchmark=benchmark, seed=seed, preset=preset)
     cfg.algo.name = algo
     _apply_paper_weights(cfg)
-    if algo == "multitask":
-        cfg.eval.keep = "last"  # LIBERO's multitask.yaml: no model selection
-    if preset == "paper":
-        return cfg  # the dataclass defaults are LIBERO's / the paper's
-    if preset in ("quick", "long"):
-        # Sized from closed-loop probes on the tabletop suites (docs/training.md, "How quick was
-        # sized"): lr 3e-3 learns a task at 32 px / L = 4 where 1e-3 did not in this budget; 50
-        # demos = 25 full passes of ~117 steps. Through the trainer, 15 passes left a fresh first
-        # task at 0.62 (6 re-evaluations of 10 episodes), 25 passes gave 0.83.
-        cfg.data.image_size = 32
-        cfg.data.seq_len = 4
-        cfg.policy.size = "small"
-        cfg.algo.rank = 24
-        cfg.algo.n_memories = 200
-        # one set of distillation weights on every suite, the paper's OBJECT ones: its larger
-        # SPATIAL / GOAL weights were tuned on LIBERO's features. Here the raw image-feature
-        # distance is of one order on all suites (2e3-1e4 at the start of a task), so GOAL's 0.3
-        # made the weighted image term 100-250x the BC loss, and neither M2Distill nor SPREAD
-        # learnt a new object (grid 4, tabletop_goal seed 0, task 2: c_22 0.05 and 0.0; ER 0.95)
-        _set_distillation_weights(cfg, *PAPER_WEIGHTS["object"])
-        cfg.train.n_epochs = 25
-        cfg.train.lr = 3e-3
-        cfg.train.lr_min = 3e-4
-        # a one-pass warm-up for every task after the first: without it, 2 of 6 random streams never
-        # learnt a new task from a trained policy (0/20 at every evaluation), with it 0 of 8 did;
-        # from scratch it cost the first task (best epoch 0.78 against 0.92), so stage 0 skips it
-        cfg.train.warmup_steps = 100
-        cfg.train.translation = 4  # of 32 px (LIBERO: 8 of 128)
-        # LIBERO's lambda 50000 made the EWC term ~100x the BC loss at a task's start here and EWC
-        # learnt nothing new (object task 1: 0.0 at every evaluation); 5000 (~10x) is the largest
-        # tried that learnt it (0.70). Every lambda from 500 to 5000 forgot task 0 all the same.
-        cfg.algo.ewc_lambda = 5000.0
-        # sample the GMM's modes with a small fixed std when acting (robomimic's low-noise
-        # evaluation): Sequential's fresh-task success 0.87 against 0.60 with full sampling
-        cfg.policy.eval_noise = "low"
-        # left/right-of-the-plate embed 0.997 alike and share one scene: with raw embeddings the
-        # replay methods never learnt the second task (ER 0/10; its policy ignored the instruction),
-        # with the suite-standardized ones ER reached 10/10 and kept the first at 7/10
-        cfg.policy.text_norm = "suite"
-        cfg.algo.post_prune_epochs = 3
-        cfg.eval.every = 5
-        # LIBERO's 20 episodes: with 10, model selection (LIBERO's strict-improvement rule, ties
-        # keep the earliest) picked a first task's epoch-10 policy (0.52 re-evaluated) over its
-        # epoch-25 one (0.83) on four lucky 8/10 ties
-        cfg.eval.n_episodes = 20
-        cfg.eval.max_steps = 0
-        cfg.eval.heldout_episodes = 5
-        cfg.eval.n_envs = 20  # one worker per episode: the policy sees all episodes in one batch
-        cfg.protocol.n_tasks = 3
-        if preset == "long":
-            _make_long(cfg)
-        return cfg
-    # smoke: every stage once, in seconds
-    cfg.data.n_demos = 2
-    cfg.data.image_size = 32
-    cfg.data.seq_len = 4
-    cfg.policy.size = "tiny"
-    cfg.algo.rank = 4
-    cfg.algo.n_memories = 8
-    cfg.algo.replay_batch_size = 4
-    cfg.algo.post_prune_epochs = 1
-    cfg.algo.policy_samples = 4
-    cfg.train.n_epochs = 1
-    cfg.train.batch_size = 4
-    cfg.train.max_steps_per_epoch = 2
-    cfg.eval.every = 1
-    cfg.eval.n_episodes = 2
-    cfg.eval.max_steps = 10
-    cfg.eval.n_envs = 0
-    cfg.eval.heldout_episodes = 1
-    cfg.protocol.n_tasks = 2
-    cfg.log.tensorboard = False
-    cfg.log.progress = False
+    for key, value in {**METHOD_DEFAULTS.get(algo, {}), **PRESETS[preset]}.items():
+        set_key(cfg, key, value)
     return cfg
 
 
