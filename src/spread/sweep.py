@@ -99,14 +99,14 @@ class Outcome:
 
 def parse_overrides(items: Iterable[str]) -> dict[str, str]:
     """``["a.b=1", "c=x"]`` -> ``{"a.b": "1", "c": "x"}``; a later value for a key wins."""
+    from spread.training.config import ConfigError, split_override
+
     parsed: dict[str, str] = {}
     for item in items:
-        if not isinstance(item, str) or "=" not in item:
-            raise SweepError(f"override {item!r} is not of the form key=value (e.g. algo.rank=32)")
-        key, value = item.split("=", 1)
-        key, value = key.strip(), value.strip()
-        if not key or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.]*", key):
-            raise SweepError(f"override {item!r}: {key!r} is not a dotted config key")
+        try:
+            key, value = split_override(item)
+        except ConfigError as err:
+            raise SweepError(str(err)) from None
         parsed[key] = value
     return parsed
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -371,10 +372,7 @@ def apply_overrides(cfg: RunConfig, overrides: typing.Iterable[str]) -> RunConfi
     """Apply ``section.key=value`` strings in place, each parsed to the field's declared type."""
     hints_cache: dict[type, dict[str, Any]] = {}
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} is not of the form key=value (e.g. algo.rank=32)")
-        key, text = item.split("=", 1)
-        key = key.strip()
+        key, text = split_override(item)
         parts = key.split(".")
         target: Any = cfg
         for part in parts[:-1]:
@@ -388,8 +386,19 @@ def apply_overrides(cfg: RunConfig, overrides: typing.Iterable[str]) -> RunConfi
         cls = type(target)
         if cls not in hints_cache:
             hints_cache[cls] = typing.get_type_hints(cls)
-        setattr(target, leaf, _parse_value(key, text.strip(), hints_cache[cls][leaf]))
+        setattr(target, leaf, _parse_value(key, text, hints_cache[cls][leaf]))
     return cfg
+
+
+def split_override(item: Any) -> tuple[str, str]:
+    """``"algo.rank=32"`` -> ``("algo.rank", "32")``; anything else is a ConfigError naming it."""
+    if not isinstance(item, str) or "=" not in item:
+        raise ConfigError(f"override {item!r} is not of the form key=value (e.g. algo.rank=32)")
+    key, text = item.split("=", 1)
+    key = key.strip()
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.]*", key):
+        raise ConfigError(f"override {item!r}: {key!r} is not a dotted config key")
+    return key, text.strip()
 
 
 def _sections_of(obj: Any) -> dict[str, Any]:
