@@ -59,7 +59,8 @@ class FakeTrainer:
         self.calls: list[tuple[str, bool]] = []
         self.fail, self.interrupt = set(fail), set(interrupt)
 
-    def __call__(self, spec: RunSpec, run_dir: Path, force: bool) -> dict:
+    def __call__(self, spec: RunSpec, out: Path, force: bool) -> dict:
+        run_dir = spec.run_dir(out)
         self.calls.append((spec.name, force))
         if spec.name in self.fail:
             raise RuntimeError(f"boom in {spec.name}")
@@ -170,7 +171,7 @@ def test_a_signal_that_stops_a_run_stops_the_sequential_sweep(tmp_path: Path) ->
 
     started = []
 
-    def stopped(spec, run_dir, force):
+    def stopped(spec, out, force):
         started.append(spec)
         raise TrainingInterrupted("stopped by SIGTERM after epoch 1 of stage 0 (step 4)", 15)
 

@@ -297,6 +297,7 @@ def run_state(spec: RunSpec, out: Path) -> str:
     return "complete" if results.complete else "resume"
 
 
+# run_fn(spec, out, force): train ``spec`` into ``spec.run_dir(out)`` (OUT is the sweep's folder)
 RunFn = Callable[[RunSpec, Path, bool], Any]
 
 # where a sweep's runs share the first stages they would learn alike (spread/training/first_stage.py)
@@ -325,17 +326,16 @@ def trainer_overrides(spec: RunSpec, out: Path) -> tuple[str, ...]:
     return kept + (f"data.demo_dir={demo_dir_for(spec, out)}",)
 
 
-def train_run(spec: RunSpec, run_dir: Path, force: bool = False) -> Any:
+def train_run(spec: RunSpec, out: Path, force: bool = False) -> Any:
     """The default run function: the trainer, in this process (it resumes an interrupted run)."""
     from spread.training.trainer import run_training
 
-    out = Path(run_dir).parents[3]  # run_dir = OUT/<benchmark>/<algo>/<tag>/seed<k>
     overrides = trainer_overrides(spec, out)
     return run_training(
         spec.benchmark,
         spec.algo,
         spec.seed,
-        run_dir,
+        spec.run_dir(out),
         spec.preset,
         overrides,
         force,
@@ -377,7 +377,7 @@ def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int 
         torch.set_num_threads(threads)  # keep to the CPUs the run declared
     start = time.perf_counter()
     try:
-        run_fn(spec, run_dir, force)
+        run_fn(spec, out, force)
     except Exception as err:  # noqa: BLE001 - every failure is reported, none stops the sweep
         if getattr(err, "exit_status", None):  # a stop the user asked for (SIGINT / SIGTERM) ends the sweep
             raise
