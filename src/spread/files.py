@@ -82,12 +82,15 @@ def make_dir(folder: Path) -> None:
         raise RunWriteError(folder, exc.errno) from exc
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> str:
+    """Write ``data`` atomically to ``path``; return its sha256 (no second read of the file)."""
     write_atomic(path, lambda tmp: Path(tmp).write_bytes(data))
+    return hashlib.sha256(data).hexdigest()
 
 
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+def atomic_write_json(path: Path, obj: Any) -> str:
+    """``obj`` as indented JSON (NaN refused), written atomically; return its sha256."""
+    return atomic_write_bytes(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
 
 
 def sha256_file(path: Path) -> str:

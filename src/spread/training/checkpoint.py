@@ -30,9 +30,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
-from spread.files import atomic_write_json, make_dir, sha256_file, write_atomic
+from spread.files import atomic_write_bytes, atomic_write_json, make_dir, sha256_file
 
 _TREE_KEY = "spread_tree"
 CHECKSUMS = "checksums.json"
@@ -83,11 +84,11 @@ def _decode(node: Any, tensors: dict[str, torch.Tensor]) -> Any:
     return node
 
 
-def save_tree(path: Path, tree: Any) -> None:
-    """Store a nested state atomically as one safetensors file."""
+def save_tree(path: Path, tree: Any) -> str:
+    """Store a nested state atomically as one safetensors file; return the file's sha256."""
     tensors: dict[str, torch.Tensor] = {}
     metadata = {_TREE_KEY: json.dumps(_encode(tree, tensors))}
-    write_atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+    return atomic_write_bytes(path, safetensors_bytes(tensors, metadata=metadata))
 
 
 def load_tree(path: Path) -> Any:
@@ -119,13 +120,15 @@ def saved_policy_stages(run_dir: Path) -> list[int]:
     return sorted(int(suffix) for suffix in suffixes if suffix.isdigit())
 
 
-def save_policy(folder: Path, policy: torch.nn.Module) -> None:
-    """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically."""
+def save_policy(folder: Path, policy: torch.nn.Module) -> dict[str, str]:
+    """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically; their sha256."""
     folder = Path(folder)
     make_dir(folder)
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    write_atomic(folder / "model.safetensors", lambda tmp: save_file(state, str(tmp)))
-    atomic_write_json(folder / "config.json", policy.config.to_dict())
+    return {
+        "model.safetensors": atomic_write_bytes(folder / "model.safetensors", safetensors_bytes(state)),
+        "config.json": atomic_write_json(folder / "config.json", policy.config.to_dict()),
+    }
 
 
 def load_policy_state(folder: Path) -> dict[str, torch.Tensor]:
@@ -196,9 +199,12 @@ class CheckpointStore:
         folder = self.root / f"ckpt_{number:06d}"
         if folder.exists():  # left by a kill before its pointer moved, or did not load: rewrite it
             shutil.rmtree(folder)
-        save_policy(folder, policy)
-        save_tree(folder / "training_state.safetensors", training_state)
-        atomic_write_json(folder / CHECKSUMS, {name: sha256_file(folder / name) for name in _CHECKED})
+        # the checksums of the bytes written, not of a second read (which would re-read the checkpoint)
+        digests = save_policy(folder, policy)
+        digests["training_state.safetensors"] = save_tree(
+            folder / "training_state.safetensors", training_state
+        )
+        atomic_write_json(folder / CHECKSUMS, {name: digests[name] for name in _CHECKED})
         atomic_write_json(self.root / "latest.json", {"folder": folder.name, "number": number})
         self._loaded = None
         for old in self.folder_numbers():

@@ -81,5 +81,4 @@ class FirstStageCache:
         """Write atomically: the data first, then the checksum file that makes it valid."""
         data, meta = self._paths(key)
         self.root.mkdir(parents=True, exist_ok=True)
-        save_tree(data, snapshot)
-        atomic_write_json(meta, {"sha256": sha256_file(data), "source_run": source})
+        atomic_write_json(meta, {"sha256": save_tree(data, snapshot), "source_run": source})
