@@ -14,30 +14,30 @@ import sys
 import time
 from pathlib import Path
 
-DEMO_BENCHMARK = "tabletop_object"
+DEMO_BENCHMARK = "tabletop_goal"
 DEMO_ALGOS = ("sequential", "er", "spread")
 
-# The budget: the whole demo must finish within 15 minutes on a 2-core CPU machine. The `quick`
-# preset alone does not (3 tasks x 15 epochs, ~50 min for the three methods). The demo keeps its
-# model, data and learning rate (small policy, 32 px, L = 4, 50 demos, lr 3e-3) and learns 2
-# tasks for 10 full passes (~1170 steps) each, evaluating at epoch 0 and at the end on 5
-# episodes. Measured on the 2-core machine: a step costs 0.07 s at batch 32 and 0.105 s at 64
-# (replay doubles the batch) with 2 threads, SPREAD's teacher adds ~35 %: ~10 min of training
-# for the three methods; an offline probe of this schedule reached 5/10 on tabletop_object task 0
-# (docs/training.md). `smoke` is the seconds-long test setting.
+# The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ
+# 2-3x in speed), so about 8 on the one it was sized on. It keeps `quick`'s model, data and
+# learning rate (small policy, 32 px, L = 4, 50 demos, lr 3e-3) and learns the first 2 tasks of
+# tabletop_goal ("put the red cube in the basket", then "... on the plate": one object, a new
+# goal, which Sequential overwrites and replay keeps): 10 passes for the first task, trained once
+# and shared by the three methods (spread/training/first_stage.py), 5 for the second, evaluated at
+# epochs 0, 5 and 10 on 5 episodes in 5 worker processes. Measured figures: docs/report.md.
 DEMO_BUDGET_MINUTES = 15
-# For the estimate printed at the start, from the demo measured on the 2-core machine (docs/report.md,
-# "spread demo"): a tabletop_object demonstration gives ~82 training windows at L = 4 (128.5 steps of
-# 32 per pass over 50); augmentation, evaluation, data loading and start-up took 40-57 % on top of the
-# bare training steps this times; the 100 demonstrations took 33 s to record.
-WINDOWS_PER_DEMO = 82
+# For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
+# the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
+# and start-up add to the bare training steps it times (docs/report.md, "spread demo"), and the
+# seconds to record one demonstration.
+WINDOWS_PER_DEMO = {"tabletop_goal": 65, "tabletop_object": 74, "tabletop_spatial": 69}
 OVERHEAD = 1.5
 RECORD_S_PER_DEMO = 0.33
 DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
     "quick": (
         "protocol.n_tasks=2",
-        "train.n_epochs=10",
-        "eval.every=10",
+        "train.first_stage_epochs=10",
+        "train.n_epochs=5",
+        "eval.every=5",
         "eval.n_episodes=5",
         "eval.n_envs=5",
         "eval.heldout_episodes=5",
@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset",
         choices=sorted(DEMO_OVERRIDES),
         default="quick",
-        help="quick: the 15-minute comparison; smoke: a seconds-long check of every stage",
+        help="quick: the comparison (8 minutes here, 15 at most); smoke: a seconds-long check of every stage",
     )
     parser.add_argument("--benchmark", default=DEMO_BENCHMARK, help="an embedded benchmark (tabletop_*)")
     parser.add_argument("--seed", type=int, default=0)
@@ -96,9 +96,7 @@ def run(args: argparse.Namespace) -> int:
         f"runs in {out / 'runs'}, demonstrations in {args.data or out / 'demos'}"
     )
     if args.preset == "quick":
-        print(
-            f"  budget: about {DEMO_BUDGET_MINUTES} minutes on an idle 2-core CPU; finished steps are reused"
-        )
+        print(f"  budget: at most {DEMO_BUDGET_MINUTES} min on an idle 2-core CPU; finished steps are reused")
     print(f"  torch threads: {threads} (cores left free by other work)")
     if args.preset == "quick":
         announce_estimate(specs, Path(data_root))
@@ -171,7 +169,7 @@ def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
             cfg, cfg.train.batch_size + (cfg.algo.replay_batch_size if replay else 0), spec.algo == "spread"
         )
         step_s[spec.algo] = later
-        steps_per_pass = -(-cfg.data.n_demos * WINDOWS_PER_DEMO // cfg.train.batch_size)
+        steps_per_pass = -(-cfg.data.n_demos * WINDOWS_PER_DEMO[spec.benchmark] // cfg.train.batch_size)
         n_tasks = cfg.protocol.n_tasks
         first_epochs = cfg.train.first_stage_epochs or cfg.train.n_epochs
         train = steps_per_pass * (
