@@ -77,3 +77,45 @@ def test_another_seed_or_setting_does_not_match(demo_dir, tmp_path):
 @pytest.mark.parametrize(("algo", "shares"), [("packnet", False), ("multitask", False), ("m2distill", True)])
 def test_only_methods_whose_first_stage_is_plain_bc_share_it(algo, shares):
     assert build_method(resolve_config("tabletop_object", algo, 0, "smoke").algo).shares_first_stage is shares
+
+
+def _held(lock_file) -> bool:
+    import fcntl
+    import os
+
+    if not lock_file.exists():
+        return False
+    fd = os.open(lock_file, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
+def test_a_run_waits_for_the_first_stage_another_process_is_training(demo_dir, tmp_path, capfd):
+    import subprocess
+    import sys
+    import time
+
+    cache = tmp_path / "first_stages"
+    longer = ["train.first_stage_epochs=15"]  # a first stage of some seconds, to be caught training
+    reference = _run("er", "smoke", longer, demo_dir, tmp_path / "reference", None)  # (records the demos)
+    trainer = subprocess.Popen(
+        [sys.executable, "-m", "spread.cli", "train", "--benchmark", "tabletop_object", "--algo",
+         "sequential", "--out", str(tmp_path / "seq"), "--preset", "smoke", "--first-stage-cache",
+         str(cache), f"data.demo_dir={demo_dir / 'smoke'}", *DETERMINISTIC, *longer],
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not any(_held(lock) for lock in cache.glob("*.lock")):
+        assert trainer.poll() is None and time.monotonic() < deadline, "the first run never took the lock"
+        time.sleep(0.05)
+    results = _run("er", "smoke", longer, demo_dir, tmp_path / "er", cache)
+    assert trainer.wait(timeout=120) == 0
+    assert "waiting for another run to finish the first stage" in capfd.readouterr().err
+    assert results["first_stage_shared"] is True
+    got, want = comparable(results), comparable(reference)
+    got.pop("first_stage_shared")
+    assert sorted(k for k in set(got) | set(want) if k != "config" and got.get(k) != want.get(k)) == []

@@ -8,10 +8,13 @@ read-only folder) removes its temporary file and raises ``RunWriteError`` naming
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import re
+import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -96,3 +99,25 @@ def atomic_write_json(path: Path, obj: Any) -> str:
 def sha256_file(path: Path) -> str:
     with open(path, "rb") as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+@contextlib.contextmanager
+def waiting_lock(lock_file: Path, waiting_message: str):
+    """Hold an exclusive ``flock`` on ``lock_file``; while another process holds it, say
+    ``waiting_message`` once (on stderr) and wait. The kernel drops the lock when its holder's
+    descriptor closes, so a holder that dies frees it; the file stays (deleting it would let two
+    processes lock two different files)."""
+    lock_file = Path(lock_file)
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(waiting_message, file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:  # a file system without flock (some network mounts): go on unguarded
+            warnings.warn(f"cannot lock {lock_file} ({exc}); going on without a lock", stacklevel=3)
+        yield
+    finally:
+        os.close(fd)

@@ -19,12 +19,9 @@ sharing the demo cache) says once that it waits, and then reuses the file the fi
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
 import multiprocessing as mp
 import os
 import queue as queue_module
-import sys
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -35,6 +32,7 @@ import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
+from spread.files import waiting_lock
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
 MIN_SUCCESS_RATE = 0.5
@@ -139,24 +137,9 @@ def lock_path(path: str | os.PathLike) -> Path:
     return path.with_name(path.name + ".lock")
 
 
-@contextlib.contextmanager
 def recording_lock(path: Path):
     """Hold ``path``'s lock; when another process holds it, say so once and wait for it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock_path(path), os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            from tqdm.auto import tqdm
-
-            tqdm.write(f"waiting for another process to finish recording {path}", file=sys.stderr)
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        except OSError as exc:  # a file system without flock (some network mounts): record unguarded
-            warnings.warn(f"cannot lock {lock_path(path)} ({exc}); recording without a lock", stacklevel=3)
-        yield
-    finally:
-        os.close(fd)  # drops the lock (as does the death of this process)
+    return waiting_lock(lock_path(path), f"waiting for another process to finish recording {path}")
 
 
 def record_task(

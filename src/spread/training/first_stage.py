@@ -10,8 +10,10 @@ about a fifth of a `long` run.
 
 The key is everything that can change the first stage: the whole config except its ``algo``
 section, the library versions, and the source of this package (a snapshot from other code is
-never reused). A method opts in through ``Method.shares_first_stage``. A snapshot that fails to
-load is reported in one warning and the stage is trained again, which rewrites it.
+never reused). A method opts in through ``Method.shares_first_stage``. A run holds the key's lock
+while it trains the stage, so a second run with the same key (a parallel sweep worker) waits for
+it instead of training it too. A snapshot that fails to load is reported in one warning and the
+stage is trained again, which rewrites it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import spread
-from spread.files import atomic_write_json, sha256_file
+from spread.files import atomic_write_json, sha256_file, waiting_lock
 from spread.training.checkpoint import CheckpointError, load_tree, save_tree
 
 # what a first stage writes into results.json (its curves, losses, audit and timings)
@@ -58,6 +60,13 @@ class FirstStageCache:
 
     def _paths(self, key: str) -> tuple[Path, Path]:
         return self.root / f"{key}.safetensors", self.root / f"{key}.json"
+
+    def hold(self, key: str):
+        """A context that holds ``key`` (waiting, with a message, while another run trains it)."""
+        return waiting_lock(
+            self.root / f"{key}.lock",
+            f"waiting for another run to finish the first stage it shares with this one ({self.root})",
+        )
 
     def load(self, key: str) -> dict[str, Any] | None:
         """The snapshot saved under ``key``, or None (absent, or damaged: then one warning)."""

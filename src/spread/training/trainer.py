@@ -324,6 +324,7 @@ class Trainer:
         self.stop = StopRequest()
         shared = first_stage_cache is not None and self.method.shares_first_stage
         self.first_stages = FirstStageCache(first_stage_cache) if shared else None
+        self._first_stage_hold = contextlib.ExitStack()  # the first stage's lock while it trains
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -752,7 +753,7 @@ class Trainer:
     # -- the run ----------------------------------------------------------------------------
     def run(self) -> dict:
         """Hold ``out`` (``RunLockError`` at once if another process does), learn, release it."""
-        with RunLock(self.out), self.stop:
+        with RunLock(self.out), self.stop, self._first_stage_hold:
             return self._run()
 
     def _run(self) -> dict:
@@ -858,15 +859,19 @@ class Trainer:
             self.first_stages.save(self._first_stage_key(), snapshot, source=str(self.out))
         except OSError as exc:  # a cache that cannot be written costs the next run time, not this run
             warnings.warn(f"first stage not shared: {exc}", FirstStageWarning, stacklevel=2)
+        self._first_stage_hold.close()  # a run waiting for this stage loads it now
 
     def _load_first_stage(self) -> bool:
         """Take the first stage another run trained identically; False when there is none."""
         if self.first_stages is None:
             return False
         started = time.perf_counter()
-        snapshot = self.first_stages.load(self._first_stage_key())
+        key = self._first_stage_key()
+        self._first_stage_hold.enter_context(self.first_stages.hold(key))  # held until it is saved
+        snapshot = self.first_stages.load(key)
         if snapshot is None:
             return False
+        self._first_stage_hold.close()
         self.method.start_task(self.ctx)
         self.results.update(snapshot["results"])
         set_rng_state(snapshot["rng"])
