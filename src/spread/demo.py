@@ -9,6 +9,7 @@ demonstrations and skips finished runs, so an interrupted demo picks up where it
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -148,8 +149,24 @@ def step_seconds(cfg, batch_size: int, teacher: bool, repeats: int = 3) -> float
     from spread.models.policy import time_train_step
     from spread.training.trainer import build_policy_config
 
-    config = build_policy_config(cfg, joint_dim=7, gripper_dim=2, text_dim=384)  # tabletop, MiniLM
+    joint_dim, gripper_dim, text_dim = input_dims(cfg.benchmark, cfg.policy.text_encoder)
+    config = build_policy_config(cfg, joint_dim=joint_dim, gripper_dim=gripper_dim, text_dim=text_dim)
     return time_train_step(config, batch_size, repeats, teacher=teacher)
+
+
+@functools.cache
+def input_dims(benchmark: str, text_encoder: str) -> tuple[int, int, int]:
+    """(joint, gripper, instruction embedding) sizes a policy of ``benchmark`` reads."""
+    from spread.benchmarks import get_benchmark
+    from spread.models.text import get_text_encoder
+
+    env = get_benchmark(benchmark).make_env(0, image_size=32)
+    try:
+        spaces = env.observation_space
+        joint, gripper = spaces["joint_states"].shape[0], spaces["gripper_states"].shape[0]
+    finally:
+        env.close()
+    return int(joint), int(gripper), int(get_text_encoder(text_encoder).dim)
 
 
 def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
