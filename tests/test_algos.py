@@ -1,15 +1,23 @@
 """Each method's parts on a tiny policy: loss terms, replay, EWC Fisher, PackNet masks, SPREAD(0) == ER."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 
 from spread.algos import TrainContext, build_method, method_names
-from spread.algos.parts import TEACHER_MODES, FeatureDistillation, PolicyDistillation, Teacher
+from spread.algos.parts import (
+    TEACHER_MODES,
+    FeatureDistillation,
+    PolicyDistillation,
+    Teacher,
+    set_teacher_mode,
+)
 from spread.data.dataset import SequenceDataset, to_policy_batch
 from spread.losses import feature_l2_distillation, latents_to_matrix, subspace_distillation
 from spread.models import ResNetTPolicy
-from spread.training.config import AlgoConfig, apply_overrides, make_preset
+from spread.training.config import AlgoConfig, ConfigError, apply_overrides, make_preset, resolve_config
 from spread.training.trainer import build_policy_config
 
 torch.set_num_threads(1)
@@ -185,8 +193,12 @@ def test_distill_on_replay_compares_teacher_and_student_on_the_replayed_windows_
     teacher.distill_on, ctx.replay_start = "replay", None
     with pytest.raises(RuntimeError, match="no replayed windows"):
         teacher.outputs(batch, output, ctx)
-    with pytest.raises(ValueError, match="distill_on"):
-        Teacher("eval", "current")
+    with pytest.raises(
+        ConfigError, match="algo.distill_on='current' is not valid; choose from batch, replay"
+    ):
+        resolve_config("tabletop_object", "spread", 0, "smoke", ["algo.distill_on=current"])
+    with pytest.raises(ValueError, match="distill_on 'current'; choose from batch, replay"):
+        Teacher("eval", "current")  # a part built by hand is checked against the same Literal
 
 
 def test_subspace_rank_is_capped_by_the_samples_of_a_short_batch():
@@ -351,7 +363,12 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
     from spread.algos.base import method_names
     from spread.training import config
 
-    files = {p.stem for p in Path(spread.algos.__path__[0]).glob("*.py")} - {"__init__", "base", "parts"}
+    files = {p.stem for p in Path(spread.algos.__path__[0]).glob("*.py")} - {
+        "__init__",
+        "base",
+        "parts",
+        "settings",
+    }
     assert set(method_names()) == files
     assert set(config.ALGO_NAMES) == files
     with pytest.raises(config.ConfigError, match="algo.name"):
@@ -421,6 +438,8 @@ def test_teacher_train_stats_sees_the_features_a_train_mode_student_sees():
         if "running" in key:
             assert torch.equal(value, running[key]), f"the teacher's {key} moved"
     assert not teachers["train_stats"].model.layers[0].training  # dropout off
+    with pytest.raises(ValueError, match="teacher mode"):
+        set_teacher_mode(copy.deepcopy(policy), "train")
     with pytest.raises(ValueError, match="teacher mode"):
         Teacher("train")
 

@@ -13,19 +13,32 @@ A ``Part`` implements any of a handful of hooks (each a no-op by default):
   ``state_dict()`` / ``load_state_dict(state, ctx)``   what a resumed run needs
 
 A ``Method`` is a name plus a list of parts; the loop adds the behaviour-cloning term ``bc``.
-Registering a method is one function; see ``spread/algos/er.py`` for a complete example.
+Registering a method is one function, naming the settings groups (spread/algos/settings.py) its
+builder reads; see ``spread/algos/er.py`` for a complete example.
+
+This package imports nothing from ``spread.training``: the trainer depends on the methods, and
+its config builds the ``algo`` section from the settings groups declared here.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import torch
 
-if TYPE_CHECKING:  # the config module imports nothing from here; keep it that way at run time too
-    from spread.training.config import AlgoConfig
+from spread.algos.settings import SETTINGS_GROUPS
+
+
+class AlgoSettings(Protocol):
+    """What a builder receives: the run's flat ``algo`` section, ``name`` plus every field of the
+    settings groups its method registered (``cfg.rank``, ``cfg.n_memories``, ...)."""
+
+    name: str
+
+    def __getattr__(self, key: str) -> Any: ...
 
 
 @dataclass
@@ -33,7 +46,7 @@ class TrainContext:
     """What the loop shares with the parts (a part never sees the benchmark itself)."""
 
     policy: torch.nn.Module
-    algo: AlgoConfig
+    algo: AlgoSettings
     device: torch.device
     seed: int = 0
     stage: int = 0  # index of the current stage (a task, or a jointly learned group)
@@ -155,16 +168,30 @@ class Method:
             part.load_state_dict(state[key], ctx)
 
 
-_REGISTRY: dict[str, Callable[[AlgoConfig], Method]] = {}
+Builder = Callable[[AlgoSettings], Method]
+_REGISTRY: dict[str, Builder] = {}
+_SETTINGS: dict[str, tuple[type, ...]] = {}
 
 
-def register(name: str) -> Callable:
-    """Decorator: ``@register("er") def build(cfg: AlgoConfig) -> Method``."""
+def register(name: str, settings: tuple[type, ...] = ()) -> Callable[[Builder], Builder]:
+    """Decorator: ``@register("er", settings=(ReplaySettings,)) def build(cfg) -> Method``.
 
-    def wrap(builder: Callable[[AlgoConfig], Method]) -> Callable[[AlgoConfig], Method]:
+    ``settings`` are the groups of spread/algos/settings.py whose ``algo.*`` keys the builder reads;
+    it is given only those (reading another key is an error), and they are what `spread report`
+    compares between two runs of the method and what `spread train --help` lists for it.
+    """
+    unknown = [group for group in settings if group not in SETTINGS_GROUPS]
+    if unknown:
+        raise ValueError(
+            f"method {name!r}: {', '.join(g.__name__ for g in unknown)} is not a settings group of "
+            "spread.algos.settings.SETTINGS_GROUPS (the config's algo section is built from that list)"
+        )
+
+    def wrap(builder: Builder) -> Builder:
         if name in _REGISTRY:
             raise ValueError(f"method {name!r} is already registered")
         _REGISTRY[name] = builder
+        _SETTINGS[name] = tuple(settings)
         return builder
 
     return wrap
@@ -175,15 +202,49 @@ def method_names() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def build_method(cfg: AlgoConfig) -> Method:
+def _known(name: str) -> str:
     _import_builtin_methods()
-    if cfg.name not in _REGISTRY:
-        raise ValueError(f"unknown method {cfg.name!r}; choose from {', '.join(_REGISTRY)}")
-    return _REGISTRY[cfg.name](cfg)
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(_REGISTRY)}")
+    return name
+
+
+def method_settings(name: str) -> tuple[type, ...]:
+    """The settings groups method ``name`` registered, in its order; ValueError for an unknown method."""
+    return _SETTINGS[_known(name)]
+
+
+def method_keys(name: str) -> frozenset[str]:
+    """The ``algo.*`` leaf names method ``name`` reads, plus ``"name"``."""
+    groups = method_settings(name)
+    return frozenset({"name", *(f.name for group in groups for f in dataclasses.fields(group))})
+
+
+class _RegisteredKeys:
+    """The flat ``algo`` section as a builder sees it: only the keys its method registered."""
+
+    __slots__ = ("_cfg", "_keys")
+
+    def __init__(self, cfg: AlgoSettings, keys: frozenset[str]):
+        self._cfg, self._keys = cfg, keys
+
+    def __getattr__(self, key: str) -> Any:
+        if key in self._keys:
+            return getattr(self._cfg, key)
+        raise AttributeError(
+            f"method {self._cfg.name!r} reads algo.{key}, which none of its registered settings groups "
+            f"declares; add that group to its register(..., settings=...)"
+        )
+
+
+def build_method(cfg: AlgoSettings) -> Method:
+    """The method ``cfg.name``, built from the flat ``algo`` section ``cfg``."""
+    name = _known(cfg.name)
+    return _REGISTRY[name](_RegisteredKeys(cfg, method_keys(name)))
 
 
 # modules of this package that hold building blocks, not methods
-_NOT_METHODS = frozenset({"base", "parts"})
+_NOT_METHODS = frozenset({"base", "parts", "settings"})
 
 
 def _import_builtin_methods() -> None:

@@ -1,12 +1,12 @@
 """M2Distill: replay + raw-feature L2 distillation of image, text and extra latents + policy KL."""
 
-from spread.algos.base import Method, register
+from spread.algos.base import AlgoSettings, Method, register
 from spread.algos.er import replay_part
 from spread.algos.parts import FeatureDistillation, PolicyDistillation, Teacher
-from spread.training.config import AlgoConfig
+from spread.algos.settings import DistillationSettings, ReplaySettings
 
 
-def distillation_parts(cfg: AlgoConfig, kind: str, top_fraction: float) -> list:
+def distillation_parts(cfg: AlgoSettings, kind: str, top_fraction: float) -> list:
     """Teacher + feature + policy distillation; the teacher comes last so it snapshots the final policy."""
     teacher = Teacher(cfg.teacher_mode, cfg.distill_on)
     weights = {
@@ -23,7 +23,8 @@ def distillation_parts(cfg: AlgoConfig, kind: str, top_fraction: float) -> list:
     ]
 
 
-@register("m2distill")
-def build(cfg: AlgoConfig) -> Method:
-    # M2Distill's policy KL uses every teacher sample: algo.top_fraction is SPREAD's knob, not read here
+# M2Distill's policy KL uses every teacher sample and its feature distance is L2: SPREAD's
+# algo.top_fraction and algo.distill_kind (SpreadSettings) are not read here
+@register("m2distill", settings=(ReplaySettings, DistillationSettings))
+def build(cfg: AlgoSettings) -> Method:
     return Method("m2distill", [replay_part(cfg), *distillation_parts(cfg, "l2", top_fraction=1.0)])

@@ -1,13 +1,28 @@
-"""The parts methods are built from: replay, a frozen teacher, distillation terms, EWC, PackNet."""
+"""The parts methods are built from: replay, a frozen teacher, distillation terms, EWC, PackNet.
+
+Their settings' choices and ranges are declared in spread/algos/settings.py (the ``Literal``
+types below come from there) and checked by ``config.validate`` before a run; a constructor checks
+a choice against the same ``Literal`` (``check_choice``), for a part a user builds by hand.
+"""
 
 from __future__ import annotations
 
 import copy
+import typing
 
 import torch
 from torch import nn
 
 from spread.algos.base import Part, TrainContext
+from spread.algos.settings import (
+    DistillKind,
+    DistillOn,
+    FeatureReduction,
+    MemorySelection,
+    PolicyReduction,
+    TeacherMode,
+    check_choice,
+)
 from spread.data.replay import ReplayMemory
 from spread.losses import (
     feature_l2_distillation,
@@ -31,7 +46,7 @@ class Replay(Part):
 
     plain_first_stage = True  # the memory is empty until the first task ends
 
-    def __init__(self, n_memories: int, selection: str, batch_size: int):
+    def __init__(self, n_memories: int, selection: MemorySelection, batch_size: int):
         self.settings = (n_memories, selection, batch_size)
         self.memory: ReplayMemory | None = None
 
@@ -63,10 +78,10 @@ class Replay(Part):
             self._ensure_memory(ctx).load_state_dict(state, remembered)
 
 
-TEACHER_MODES = ("eval", "train_stats")
+TEACHER_MODES: tuple[str, ...] = typing.get_args(TeacherMode)
 
 
-def set_teacher_mode(model: nn.Module, mode: str) -> nn.Module:
+def set_teacher_mode(model: nn.Module, mode: TeacherMode) -> nn.Module:
     """Put a frozen teacher in ``mode``: "eval", or "train_stats" (BatchNorm on batch statistics).
 
     "train_stats" normalises each batch by its own statistics, as the train-mode student does, so
@@ -84,9 +99,6 @@ def set_teacher_mode(model: nn.Module, mode: str) -> nn.Module:
     return model
 
 
-DISTILL_ON = ("batch", "replay")
-
-
 class Teacher(Part):
     """A frozen copy of the policy as it was at the end of the previous stage (pi^{k-1}).
 
@@ -97,11 +109,9 @@ class Teacher(Part):
 
     plain_first_stage = True  # there is no teacher before the first task ends
 
-    def __init__(self, mode: str = "eval", distill_on: str = "batch"):
-        if mode not in TEACHER_MODES:
-            raise ValueError(f"unknown teacher mode {mode!r}; choose from {', '.join(TEACHER_MODES)}")
-        if distill_on not in DISTILL_ON:
-            raise ValueError(f"unknown distill_on {distill_on!r}; choose from {', '.join(DISTILL_ON)}")
+    def __init__(self, mode: TeacherMode = "eval", distill_on: DistillOn = "batch"):
+        check_choice("teacher mode", mode, TeacherMode)
+        check_choice("distill_on", distill_on, DistillOn)
         self.mode, self.distill_on = mode, distill_on
         self.model: nn.Module | None = None
         self._cache_step: int | None = None
@@ -163,12 +173,15 @@ class FeatureDistillation(Part):
     plain_first_stage = True  # a no-op without a teacher
 
     def __init__(
-        self, teacher: Teacher, kind: str, rank: int, weights: dict[str, float], reduction: str = "sum"
+        self,
+        teacher: Teacher,
+        kind: DistillKind,
+        rank: int,
+        weights: dict[str, float],
+        reduction: FeatureReduction = "sum",
     ):
-        if reduction not in ("sum", "mean"):
-            raise ValueError(f"unknown feature reduction {reduction!r}; choose from sum, mean")
-        if kind not in ("subspace", "l2"):
-            raise ValueError(f"unknown distillation kind {kind!r}; choose from subspace, l2")
+        check_choice("distillation kind", kind, DistillKind)
+        check_choice("feature reduction", reduction, FeatureReduction)
         unknown = set(weights) - set(FEATURE_GROUPS)
         if unknown:
             raise ValueError(
@@ -217,7 +230,12 @@ class PolicyDistillation(Part):
     plain_first_stage = True  # a no-op without a teacher
 
     def __init__(
-        self, teacher: Teacher, weight: float, num_samples: int, top_fraction: float, reduction: str = "mean"
+        self,
+        teacher: Teacher,
+        weight: float,
+        num_samples: int,
+        top_fraction: float,
+        reduction: PolicyReduction = "mean",
     ):
         self.teacher, self.weight = teacher, weight
         self.num_samples, self.top_fraction, self.reduction = num_samples, top_fraction, reduction

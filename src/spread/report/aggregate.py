@@ -75,27 +75,17 @@ def flatten_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def algo_keys_read(algo: str) -> frozenset[str] | None:
     """The ``algo.*`` settings method ``algo``'s builder reads, or None when that cannot be told.
 
-    Found by building the method from a config that records what is read: every builder reads
-    its settings when it builds (they become arguments of its parts).
+    Those of the settings groups the method registered (``spread.algos.method_keys``; a builder
+    is given no other key); None for a method this installation does not know (an older run).
     """
     try:
-        from spread.algos import build_method
-        from spread.training.config import AlgoConfig
+        from spread.algos import method_keys
     except ImportError:
         return None
-    read: set[str] = set()
-
-    class RecordingAlgoConfig(AlgoConfig):
-        def __getattribute__(self, name: str):
-            if not name.startswith("_"):
-                read.add(name)
-            return super().__getattribute__(name)
-
     try:
-        build_method(RecordingAlgoConfig(name=algo))
-    except Exception:  # an unknown method (an older run) or a builder that needs more: compare all
+        return method_keys(algo)
+    except ValueError:  # an unknown method: compare every setting
         return None
-    return frozenset(read | {"name"})
 
 
 def comparable_config(config: dict[str, Any]) -> dict[str, Any]:

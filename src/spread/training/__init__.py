@@ -1,7 +1,7 @@
 """The lifelong training engine: typed config, the one loop, checkpoints, `spread train`.
 
-The trainer is imported on first use, so that `spread.training.config` stays light (the algos and
-the sweep import it).
+The trainer is imported on first use, so that `spread.training.config` stays light (the sweep and
+the CLI import it; the algos import nothing from here).
 """
 
 from spread.training.config import ConfigError, RunConfig, make_preset, resolve_config

@@ -9,11 +9,48 @@ Running the same command again resumes the run from its last checkpoint.
 from __future__ import annotations
 
 import argparse
+import textwrap
 
-from spread.training.config import ALGO_NAMES, PRESET_NAMES
+from spread.training.config import ALGO_NAMES, PRESET_NAMES, AlgoConfig
+
+
+def algo_keys_help(width: int = 100, indent: int = 35) -> str:
+    """The ``algo.*`` keys, grouped by the methods that read them, with defaults and help text."""
+    import dataclasses
+
+    from spread.algos import method_settings
+    from spread.algos.settings import SETTINGS_GROUPS, describe, group_title
+
+    defaults = AlgoConfig()
+    readers = {
+        group: [name for name in ALGO_NAMES if group in method_settings(name)] for group in SETTINGS_GROUPS
+    }
+    lines = [
+        "algo.* keys (key=value) with their defaults (a preset changes some; docs/training.md),",
+        "by the methods that read them (a method ignores the others):",
+    ]
+    plain = [name for name in ALGO_NAMES if not method_settings(name)]
+    if plain:
+        lines.append(f"  {', '.join(plain)}: none")
+    for group, names in readers.items():
+        if not names:
+            continue
+        lines += ["", f"  {', '.join(names)} -- {group_title(group)}:"]
+        for f in dataclasses.fields(group):
+            head = f"    algo.{f.name}={getattr(defaults, f.name)}"
+            lines += textwrap.wrap(
+                describe(group, f),
+                width,
+                initial_indent=f"{head:<{indent}}" if len(head) < indent else head + " ",
+                subsequent_indent=" " * indent,
+                break_on_hyphens=False,
+            )
+    return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = algo_keys_help()
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--benchmark", required=True, help="e.g. tabletop_object, libero_object")
     parser.add_argument("--algo", required=True, choices=ALGO_NAMES)
     parser.add_argument("--seed", type=int, default=0)

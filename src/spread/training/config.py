@@ -9,6 +9,10 @@ Presets:
   ``quick``  a laptop CPU on the tabletop suites: small policy, 32x32 images, 3 tasks, few epochs.
   ``long``   ``quick`` over all 10 tasks of a suite with a LIBERO-proportioned replay memory.
   ``smoke``  the smallest run that still exercises every stage (seconds).
+
+The ``algo`` section is built from the settings groups the methods declare
+(spread/algos/settings.py): one flat dataclass of ``name`` and every group's fields, validated
+from their declarations (``Literal`` choices, ``setting`` ranges).
 """
 
 from __future__ import annotations
@@ -18,20 +22,44 @@ import json
 import re
 import types
 import typing
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from spread.algos import settings as algo_settings
 
-def __getattr__(name: str):
-    # ALGO_NAMES is read from the method registry (every module of spread.algos), so that adding
-    # a method is one file; computed on first use because the registry imports torch.
-    if name == "ALGO_NAMES":
+
+class _MethodNames(Sequence[str]):
+    """The registered methods' names, read from the registry (every module of spread.algos) on
+    first use, because the registry imports torch; adding a method is one file."""
+
+    def _names(self) -> tuple[str, ...]:
         from spread.algos.base import method_names
 
         return method_names()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return self._names()[index]
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names()
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Sequence) and tuple(self) == tuple(other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return repr(self._names())
 
 
+ALGO_NAMES: Sequence[str] = _MethodNames()
 PROTOCOL_NAMES = ("sequential", "pretrain-then-sequential")
 
 
@@ -47,39 +75,28 @@ class DataConfig:
     image_size: int = 128  # demo and evaluation image size (LIBERO: 128)
 
 
-@dataclass
-class AlgoConfig:
-    name: str = "sequential"
-    # replay (er, m2distill, spread)
-    n_memories: int = 1000  # sequences remembered per old task (paper ER: 1000)
-    memory_selection: str = "uniform"  # "uniform" (paper, seeded) | "first" (LIBERO)
-    replay_batch_size: int = 32  # concatenated to the current batch, as LIBERO does
-    # ewc (LIBERO: online, lambda 50000, gamma 0.9)
-    ewc_lambda: float = 50000.0
-    ewc_gamma: float = 0.9
-    # packnet (LIBERO: prune 75 %, 50 post-prune epochs)
-    prune_fraction: float = 0.75
-    post_prune_epochs: int = 50
-    # distillation (m2distill, spread)
-    distill_kind: str = "subspace"  # "subspace" (SPREAD) | "l2" (M2Distill)
-    rank: int = 48  # subspace rank; 0 = full rank (the feature size)
-    lambda_image: float = 0.005
-    lambda_text: float = 0.005
-    lambda_extra: float = 0.005
-    lambda_policy: float = 0.003
-    policy_samples: int = 10  # B: actions sampled from the teacher per (sequence, step)
-    top_fraction: float = 0.9  # M = floor(top_fraction * B) most confident samples
-    # the scale of the distillation terms (docs/losses_and_metrics.md, "Distillation scale"):
-    # "sum" = Eq. 2's squared Frobenius norm as printed, growing with D * N * L; "mean" = per element
-    feature_reduction: str = "sum"
-    # "mean" = Eq. 5's average over kept samples and states; "sum" = summed over the batch's states
-    policy_reduction: str = "mean"
-    # the frozen teacher's forward: "eval" (BatchNorm running statistics, no dropout) or
-    # "train_stats" (BatchNorm on the batch's own statistics, as the student sees it; no dropout)
-    teacher_mode: str = "eval"
-    # the windows the distillation terms see: "batch" = current + replayed (the paper's D^k u D^k-hat),
-    # "replay" = the replayed windows only (the teacher's forward then runs on those alone)
-    distill_on: str = "batch"
+def _algo_config() -> type:
+    """``AlgoConfig``: ``name`` plus the fields of every settings group, flat (``algo.rank``)."""
+    fields: list[tuple[str, Any, Any]] = [
+        ("name", str, field(default="sequential", metadata={"help": "the method (spread train --algo)"}))
+    ]
+    owner: dict[str, str] = {}
+    for group in algo_settings.SETTINGS_GROUPS:
+        types_ = algo_settings.field_types(group)
+        for f in dataclasses.fields(group):
+            if f.name == "name" or f.name in owner:
+                raise TypeError(
+                    f"algo.{f.name} of {group.__name__} is already declared by {owner.get(f.name)}"
+                )
+            owner[f.name] = group.__name__
+            fields.append((f.name, types_[f.name], field(default=f.default, metadata=f.metadata)))
+    cls = dataclasses.make_dataclass("AlgoConfig", fields)
+    cls.__module__, cls.__qualname__ = __name__, "AlgoConfig"  # pickled with the RunConfig
+    cls.__doc__ = "The ``algo`` section: the method's name and every settings group's keys, flat."
+    return cls
+
+
+AlgoConfig = _algo_config()
 
 
 @dataclass
@@ -431,12 +448,25 @@ def _check_choice(key: str, value: Any, choices: typing.Sequence[Any]) -> None:
         raise ConfigError(f"{key}={value!r} is not valid; choose from {', '.join(map(str, choices))}")
 
 
-def _check_range(key: str, value: float, low: float, high: float | None = None, low_open=False) -> None:
-    bad_low = value <= low if low_open else value < low
-    if bad_low or (high is not None and value > high) or value != value:
-        left = "(" if low_open else "["
-        right = f"{high}]" if high is not None else "inf)"
-        raise ConfigError(f"{key}={value!r} is out of range; valid range {left}{low}, {right}")
+def _check_range(
+    key: str, value: float, low: float | None, high: float | None = None, low_open=False, high_open=False
+) -> None:
+    if algo_settings.out_of_range(value, low, high, low_open, high_open):
+        valid = algo_settings.format_range(low, high, low_open, high_open)
+        raise ConfigError(f"{key}={value!r} is out of range; valid range {valid}")
+
+
+def _check_declared(prefix: str, section: Any) -> None:
+    """Every field's declared choices (a ``Literal`` type) and range (``setting(min=, max=)``)."""
+    declared = algo_settings.field_types(type(section))
+    for f in dataclasses.fields(section):
+        key, value = f"{prefix}.{f.name}", getattr(section, f.name)
+        options = algo_settings.choices(declared[f.name])
+        if options is not None:
+            _check_choice(key, value, options)
+        bounds = algo_settings.value_range(f)
+        if bounds is not None:
+            _check_range(key, value, *bounds)
 
 
 def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: int | None = None) -> None:
@@ -449,17 +479,14 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
 
     _check_choice("benchmark", cfg.benchmark, BENCHMARK_NAMES)
     _check_choice("preset", cfg.preset, PRESET_NAMES)
-    _check_choice("algo.name", cfg.algo.name, __getattr__("ALGO_NAMES"))
-    _check_choice("algo.memory_selection", cfg.algo.memory_selection, ("uniform", "first"))
-    _check_choice("algo.distill_kind", cfg.algo.distill_kind, ("subspace", "l2"))
-    _check_choice("algo.feature_reduction", cfg.algo.feature_reduction, ("sum", "mean"))
-    _check_choice("algo.policy_reduction", cfg.algo.policy_reduction, ("mean", "sum"))
-    _check_choice("algo.teacher_mode", cfg.algo.teacher_mode, ("eval", "train_stats"))
-    _check_choice("algo.distill_on", cfg.algo.distill_on, ("batch", "replay"))
+    _check_choice("algo.name", cfg.algo.name, ALGO_NAMES)
+    _check_declared("algo", cfg.algo)  # every group's, whether or not this method reads it
+    from spread.algos.base import method_settings
+
     if (
         cfg.algo.distill_on == "replay"
         and cfg.algo.n_memories == 0
-        and cfg.algo.name in ("spread", "m2distill")
+        and algo_settings.DistillationSettings in method_settings(cfg.algo.name)
     ):
         raise ConfigError("algo.distill_on=replay needs a replay memory; algo.n_memories is 0")
     _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
@@ -475,16 +502,9 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
             f"device.device={cfg.device.device!r} is not valid; choose from auto, cpu, cuda, cuda:N"
         )
     for key, value in (
-        ("algo.lambda_image", cfg.algo.lambda_image),
-        ("algo.lambda_text", cfg.algo.lambda_text),
-        ("algo.lambda_extra", cfg.algo.lambda_extra),
-        ("algo.lambda_policy", cfg.algo.lambda_policy),
-        ("algo.ewc_lambda", cfg.algo.ewc_lambda),
         ("train.weight_decay", cfg.train.weight_decay),
         ("train.grad_clip", cfg.train.grad_clip),
         ("train.lr_min", cfg.train.lr_min),
-        ("algo.rank", cfg.algo.rank),
-        ("algo.n_memories", cfg.algo.n_memories),
         ("train.max_steps_per_epoch", cfg.train.max_steps_per_epoch),
         ("train.warmup_steps", cfg.train.warmup_steps),
         ("train.first_stage_epochs", cfg.train.first_stage_epochs),
@@ -492,7 +512,6 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("train.translation", cfg.train.translation),
         ("eval.max_steps", cfg.eval.max_steps),
         ("eval.n_envs", cfg.eval.n_envs),
-        ("algo.post_prune_epochs", cfg.algo.post_prune_epochs),
         ("protocol.n_pretrain", cfg.protocol.n_pretrain),
         ("protocol.task_order", cfg.protocol.task_order),
         ("protocol.n_tasks", cfg.protocol.n_tasks),
@@ -506,8 +525,6 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("data.image_size", cfg.data.image_size),
         ("train.n_epochs", cfg.train.n_epochs),
         ("train.batch_size", cfg.train.batch_size),
-        ("algo.replay_batch_size", cfg.algo.replay_batch_size),
-        ("algo.policy_samples", cfg.algo.policy_samples),
         ("eval.every", cfg.eval.every),
         ("eval.n_episodes", cfg.eval.n_episodes),
         ("eval.heldout_episodes", cfg.eval.heldout_episodes),
@@ -519,13 +536,6 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
             f"train.lr_min={cfg.train.lr_min} is above train.lr={cfg.train.lr}; the cosine schedule "
             "anneals from lr down to lr_min, so lr_min must not exceed lr"
         )
-    _check_range("algo.ewc_gamma", cfg.algo.ewc_gamma, 0, 1)
-    _check_range("algo.prune_fraction", cfg.algo.prune_fraction, 0, 1, low_open=True)
-    if cfg.algo.prune_fraction >= 1:
-        raise ConfigError(
-            f"algo.prune_fraction={cfg.algo.prune_fraction} is out of range; valid range (0, 1)"
-        )
-    _check_range("algo.top_fraction", cfg.algo.top_fraction, 0, 1, low_open=True)
     if int(cfg.algo.top_fraction * cfg.algo.policy_samples) < 1:
         raise ConfigError(
             f"algo.top_fraction={cfg.algo.top_fraction} x algo.policy_samples={cfg.algo.policy_samples} "
