@@ -77,14 +77,8 @@ from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner
 from spread.evaluation.policy_runner import evaluate_seeded
 from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
-from spread.training.trainer import (
-    Trainer,
-    eval_init_ids,
-    load_run_config,
-    matrix_eval_seed,
-    selection_eval_seed,
-    task_embeddings,
-)
+from spread.training.seeding import eval_init_ids, matrix_eval_seed, selection_eval_seed
+from spread.training.trainer import Trainer, load_run_config, task_embeddings
 
 
 def main() -> None:

@@ -260,7 +260,7 @@ def stop_after_steps(monkeypatch, n_steps: int, signum=signal.SIGTERM):
 
 
 def test_a_signal_stops_at_a_step_boundary_and_the_same_command_resumes(demo_dir, tmp_path, monkeypatch):
-    from spread.training.trainer import TrainingInterrupted
+    from spread.training.guards import TrainingInterrupted
 
     args = ["m2distill", 0]
     straight = run_training(
@@ -310,7 +310,8 @@ def test_a_nan_gradient_stops_before_the_step_and_keeps_the_checkpoint_finite(
     demo_dir, tmp_path, monkeypatch
 ):
     from spread.training.checkpoint import CheckpointStore
-    from spread.training.trainer import NonFiniteLossError, Trainer
+    from spread.training.guards import NonFiniteLossError
+    from spread.training.trainer import Trainer
 
     build = Trainer.build
 

@@ -122,7 +122,7 @@ def test_a_deferred_guard_names_the_first_bad_step_and_keeps_the_checkpoint(demo
     """Read back only at the epoch's end, a NaN from step 0 on is still reported at step 0."""
     from spread.algos.parts import OnlineEWC
     from spread.training.checkpoint import CheckpointStore
-    from spread.training.trainer import NonFiniteLossError
+    from spread.training.guards import NonFiniteLossError
 
     monkeypatch.setattr(
         OnlineEWC, "loss_terms", lambda self, batch, output, ctx: {"ewc": torch.tensor(float("nan"))}

@@ -20,7 +20,7 @@ from spread.training.checkpoint import (
     saved_policy_stages,
     stage_policy_dir,
 )
-from spread.training.trainer import rng_state, set_rng_state
+from spread.training.seeding import rng_state, set_rng_state
 
 torch.set_num_threads(1)
 ALGO = "m2distill"  # replay memory + teacher + policy KL: every kind of algorithm state

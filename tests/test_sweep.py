@@ -167,7 +167,7 @@ def test_grid_files_json_and_yaml(tmp_path: Path) -> None:
 
 
 def test_a_signal_that_stops_a_run_stops_the_sequential_sweep(tmp_path: Path) -> None:
-    from spread.training.trainer import TrainingInterrupted
+    from spread.training.guards import TrainingInterrupted
 
     started = []
 

@@ -7,7 +7,8 @@ import torch
 
 from spread.algos.parts import OnlineEWC
 from spread.training import ConfigError, RunFolderError, resolve_config, run_training
-from spread.training.trainer import NonFiniteLossError, Trainer
+from spread.training.guards import NonFiniteLossError
+from spread.training.trainer import Trainer
 
 torch.set_num_threads(1)
 BENCH = "tabletop_object"
@@ -203,7 +204,7 @@ def test_trainer_evaluates_with_the_seeds_and_init_states_a_replay_uses(tmp_path
     """experiments/probe_policy.py --reproduce replays evaluations from these helpers: they must agree."""
     import spread.evaluation.rollout as evaluation
     from spread.benchmarks import get_benchmark
-    from spread.training.trainer import eval_init_ids, matrix_eval_seed, selection_eval_seed
+    from spread.training.seeding import eval_init_ids, matrix_eval_seed, selection_eval_seed
 
     calls, real = [], evaluation.evaluate
 
@@ -371,7 +372,7 @@ def test_long_preset_is_quick_over_the_whole_stream():
 
 def test_the_trainers_step_learns_a_batch(tmp_path, demo_dir):
     """Trainer.train_step (clipping, schedule, guard, the method's hooks) lowers the BC loss of a batch."""
-    from spread.training.trainer import FiniteGuard
+    from spread.training.guards import FiniteGuard
 
     cfg = resolve_config(BENCH, "sequential", 0, "smoke", [f"data.demo_dir={demo_dir}", "train.lr=3e-3"])
     trainer = Trainer(cfg, tmp_path / "run")

@@ -155,7 +155,7 @@ def _read_results(run_dir: Path) -> dict:
 
 def heldout_init_ids(cfg, bench, task: int, n: int) -> list[int]:
     """The last ``n`` init states that neither the run's tests nor its model selection started from."""
-    from spread.training.trainer import eval_init_ids
+    from spread.training.seeding import eval_init_ids
 
     used = set(eval_init_ids(cfg, bench, task, selection=False))
     used |= set(eval_init_ids(cfg, bench, task, selection=True))
@@ -170,7 +170,7 @@ def heldout_init_ids(cfg, bench, task: int, n: int) -> list[int]:
 
 def init_ids_for(cfg, bench, task: int, mode, n: int) -> list[int]:
     """The init-state ids of ``--init-states mode`` for ``task``: official, heldout or explicit ids."""
-    from spread.training.trainer import eval_init_ids
+    from spread.training.seeding import eval_init_ids
 
     if mode == "heldout":
         return heldout_init_ids(cfg, bench, task, n)
@@ -190,7 +190,7 @@ def init_ids_for(cfg, bench, task: int, mode, n: int) -> list[int]:
 
 def task_seed(run_seed: int, stage: int, position: int | None, task: int) -> int:
     """The trainer's success-matrix seed for a task of the run's stream; a stream of its own otherwise."""
-    from spread.training.trainer import derived_seed, matrix_eval_seed
+    from spread.training.seeding import derived_seed, matrix_eval_seed
 
     if position is not None:
         return matrix_eval_seed(run_seed, position, stage)
@@ -381,7 +381,7 @@ def plan_evaluation(args: argparse.Namespace) -> Plan:
 
 def matrix_success(plan: Plan, task: int) -> float | None:
     """The run's success-matrix entry for this very evaluation (same states, seed, horizon), if any."""
-    from spread.training.trainer import eval_init_ids
+    from spread.training.seeding import eval_init_ids
 
     cfg, bench, position = plan.cfg, plan.bench, plan.positions[task]
     row = plan.results["stages"][plan.saved.stage][-1]  # the row this stage's policy filled last

@@ -22,7 +22,8 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.evaluation import PolicyRunner, save_video
     from spread.evaluation.policy_runner import evaluate_seeded
     from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
-    from spread.training.trainer import load_run_config, matrix_eval_seed, task_embeddings
+    from spread.training.seeding import matrix_eval_seed
+    from spread.training.trainer import load_run_config, task_embeddings
 
     notes = []
     for variant in variants:

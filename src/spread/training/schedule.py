@@ -66,3 +66,8 @@ class TaskSchedule:
         else:
             self.epoch, self.step_count = int(state["epoch"]), int(state["step_count"])
         self._apply()
+
+
+def is_eval_epoch(epoch: int, n_epochs: int, every: int) -> bool:
+    """Evaluate every ``every`` epochs and always after the last one (every phase's end is a candidate)."""
+    return epoch % every == 0 or epoch == n_epochs

@@ -26,15 +26,10 @@ import math
 import os
 import platform
 import random
-import shutil
 import signal
-import sys
-import threading
 import time
 import warnings
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -42,7 +37,6 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
-from spread.files import atomic_write_json
 from spread.losses import trusted_inputs
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.training.audit import GradientAudit
@@ -54,104 +48,25 @@ from spread.training.first_stage import (
     FirstStageWarning,
     first_stage_key,
 )
+from spread.training.guards import (
+    FiniteGuard,
+    StopAtStep,
+    StopRequest,
+    TrainingInterrupted,
+)
+from spread.training.run_folder import prepare_run_folder
 from spread.training.run_lock import RunLock
-from spread.training.schedule import TaskSchedule
+from spread.training.run_logging import RunLogger
+from spread.training.schedule import TaskSchedule, is_eval_epoch
+from spread.training.seeding import (
+    eval_init_ids,
+    matrix_eval_seed,
+    rng_state,
+    selection_eval_seed,
+    set_rng_state,
+)
 
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
-
-
-class RunFolderError(RuntimeError):
-    """OUT holds a run of another configuration (or something that is not a run)."""
-
-
-class NonFiniteLossError(FloatingPointError):
-    """A loss term or the gradient became NaN or inf; the message names the step, stage, task and term."""
-
-
-class TrainingInterrupted(Exception):
-    """SIGINT or SIGTERM stopped the run at a step boundary, after a checkpoint the same command resumes."""
-
-    def __init__(self, message: str, signum: int):
-        super().__init__(message)
-        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
-
-
-class _StopAtStep(Exception):
-    """Raised inside an epoch at a step boundary once a stop was requested; carries the epoch so far."""
-
-    def __init__(self, partial: dict):
-        self.partial = partial
-
-
-class FiniteGuard:
-    """Watches loss terms and the gradient norm for NaN / inf on the device, read back on request.
-
-    ``watch`` adds a few device ops per step and reads nothing; ``raise_if_bad`` reads one flag
-    and raises ``NonFiniteLossError`` naming the first bad step's term (or the gradient norm,
-    with every term's value then).
-    """
-
-    def __init__(self, device: torch.device):
-        self.device = device
-        self.bad = torch.zeros((), dtype=torch.bool, device=device)
-        self.step = torch.full((), -1, dtype=torch.long, device=device)
-        self.values: torch.Tensor | None = None
-        self.names: list[str] = []
-
-    def watch(self, step: int, terms: dict[str, torch.Tensor], grad_norm: torch.Tensor) -> None:
-        values = torch.stack([*(v.detach().float().reshape(()) for v in terms.values()), grad_norm.float()])
-        if self.values is None or list(terms) != self.names:
-            self.names, self.values = list(terms), torch.zeros_like(values)
-        new = ~torch.isfinite(values).all() & ~self.bad
-        self.values = torch.where(new, values, self.values)
-        self.step = torch.where(new, torch.tensor(step, device=self.device), self.step)
-        self.bad = self.bad | new
-
-    def raise_if_bad(self, where: Callable[[int], str]) -> None:
-        if not bool(self.bad):
-            return
-        values, step = self.values.tolist(), int(self.step)
-        for name, value in zip(self.names, values):
-            if not math.isfinite(value):
-                raise NonFiniteLossError(f"loss term {name!r} is {value} {where(step)}")
-        losses = ", ".join(f"{name} {value:.4g}" for name, value in zip(self.names, values))
-        raise NonFiniteLossError(f"the gradient norm is {values[-1]} {where(step)}; loss terms {losses}")
-
-
-class StopRequest:
-    """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once.
-
-    Installed only in the main thread (signal handlers cannot be set elsewhere); the previous
-    handlers come back on exit.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self):
-        self.signum: int | None = None
-        self._previous: dict = {}
-
-    def __enter__(self) -> StopRequest:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous = {}
-
-    def _handle(self, signum, frame) -> None:
-        if self.signum is not None:  # asked twice: stop now (what was written last stays intact)
-            self.__exit__()
-            raise KeyboardInterrupt
-        self.signum = signum
-        print(
-            f"{signal.Signals(signum).name}: stopping at the next step boundary after a checkpoint; "
-            "send it again to stop at once",
-            file=sys.stderr,
-            flush=True,
-        )
 
 
 # ----------------------------------------------------------------------------------- small helpers
@@ -224,58 +139,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def rng_state() -> dict:
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-    }
-
-
-def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def derived_seed(*parts: int) -> int:
-    """A seed for one evaluation, independent of how the training RNG has been used."""
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
-
-
-def selection_eval_seed(run_seed: int, position: int, stage: int, epoch: int, phase: int = 0) -> int:
-    """The seed of the model-selection evaluation of task ``position`` at ``epoch`` of ``stage``.
-
-    ``phase`` 1 is PackNet's post-prune finetuning. With the saved policies, these seeds let anyone
-    replay an evaluation the trainer ran (``experiments/probe_policy.py --reproduce``).
-    """
-    return derived_seed(run_seed, position, 1, stage, phase, epoch)
-
-
-def matrix_eval_seed(run_seed: int, position: int, stage: int) -> int:
-    """The seed of the success-matrix evaluation of task ``position`` after ``stage``."""
-    return derived_seed(run_seed, position, 2, stage)
-
-
-def is_eval_epoch(epoch: int, n_epochs: int, every: int) -> bool:
-    """Evaluate every ``every`` epochs and always after the last one (every phase's end is a candidate)."""
-    return epoch % every == 0 or epoch == n_epochs
-
-
-def eval_init_ids(cfg: RunConfig, bench, task: int, selection: bool) -> list[int]:
-    """The init states an evaluation of benchmark task ``task`` starts from."""
-    e = cfg.eval
-    if selection and e.model_selection == "heldout":
-        n_init = len(bench.init_states(task))
-        return list(range(n_init - e.heldout_episodes, n_init))  # disjoint from the test ids
-    return list(range(e.n_episodes))
-
-
 def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
     from spread.benchmarks import demo_cache_name
 
@@ -289,8 +152,6 @@ def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
 
 class Trainer:
     """Learns the task stream of ``cfg`` into ``out``; ``run()`` returns the results dict."""
-
-    OWNED = ("checkpoints", "policies", "tb", "results.json", "config.json")
 
     def __init__(
         self,
@@ -320,7 +181,7 @@ class Trainer:
             len(self.task_order), cfg.protocol.name, cfg.protocol.n_pretrain, self.method.joint_all_tasks
         )
         self._check_init_states()
-        self._prepare_out(force)
+        prepare_run_folder(self.out, cfg.to_dict(), force)
         self.stop = StopRequest()
         shared = first_stage_cache is not None and self.method.shares_first_stage
         self.first_stages = FirstStageCache(first_stage_cache) if shared else None
@@ -342,53 +203,6 @@ class Trainer:
                     )
                     + f" needs {needed} init states; {self.cfg.benchmark} task {k} has {n_init}"
                 )
-
-    def _prepare_out(self, force: bool) -> None:
-        config_path = self.out / "config.json"
-        resolved = self.cfg.to_dict()
-        if config_path.is_file():
-            import json
-
-            try:
-                existing = json.loads(config_path.read_text())
-            except json.JSONDecodeError:
-                existing = None
-            if existing != resolved:
-                if not force:
-                    changed = self._config_diff(existing, resolved)
-                    raise RunFolderError(
-                        f"{self.out} holds a run of another configuration ({changed}); choose another --out, "
-                        "or pass --force (force=True) to delete that run and start this one"
-                    )
-                RunLock(self.out).acquire().release()  # never delete a run another process is training
-                for name in self.OWNED:
-                    target = self.out / name
-                    if target.is_dir():
-                        shutil.rmtree(target)
-                    elif target.exists():
-                        target.unlink()
-        elif (self.out / "results.json").exists() and not force:
-            raise RunFolderError(
-                f"{self.out} has a results.json but no config.json; pass --force to overwrite it"
-            )
-        self.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(config_path, resolved)
-
-    @staticmethod
-    def _config_diff(old: Any, new: dict) -> str:
-        if not isinstance(old, dict):
-            return "its config.json is unreadable"
-        diffs = []
-        for section, value in new.items():
-            if isinstance(value, dict) and isinstance(old.get(section), dict):
-                diffs += [
-                    f"{section}.{k}: {old[section].get(k)!r} -> {v!r}"
-                    for k, v in value.items()
-                    if old[section].get(k) != v
-                ]
-            elif old.get(section) != value:
-                diffs.append(f"{section}: {old.get(section)!r} -> {value!r}")
-        return "; ".join(diffs[:5]) or "different keys"
 
     def _load_data(self) -> None:
         cfg = self.cfg
@@ -549,7 +363,7 @@ class Trainer:
 
         ``partial`` (what an interrupted epoch left in its checkpoint) resumes the epoch: the same
         batch order, its first steps already done. With ``stoppable``, a requested stop ends the
-        epoch at the next step boundary by raising ``_StopAtStep`` with that state.
+        epoch at the next step boundary by raising ``StopAtStep`` with that state.
         """
         cfg, ctx = self.cfg, self.ctx
         dataset = self.stage_dataset(ctx.stage)
@@ -592,7 +406,7 @@ class Trainer:
         timings["train_s"] += time.perf_counter() - epoch_start
         timings["steps"] += n_steps - first_step
         if stopped:
-            raise _StopAtStep({"epoch": epoch, "steps": n_steps, "sums": totals, "stream": stream_before})
+            raise StopAtStep({"epoch": epoch, "steps": n_steps, "sums": totals, "stream": stream_before})
         return {name: value / max(n_steps, 1) for name, value in totals.items()}
 
     def train_step(
@@ -817,7 +631,7 @@ class Trainer:
         for epoch in self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}"):
             try:
                 means = self.train_epoch(optimizer, schedule, epoch, partial, stoppable=True)
-            except _StopAtStep as stop:
+            except StopAtStep as stop:
                 self._checkpoint({**progress, "partial": stop.partial}, optimizer, schedule, best_state)
                 self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
             partial = None
@@ -925,7 +739,7 @@ class Trainer:
         return lifelong_metrics(self.results["success_matrix"], self.results["curves"])
 
 
-# ----------------------------------------------------------------------------------- demos, logging
+# ----------------------------------------------------------------------------------- demos
 
 
 def ensure_demos(
@@ -937,47 +751,6 @@ def ensure_demos(
     return record_demos(
         bench, demo_dir, tasks=tasks, num_demos=n_demos, image_size=image_size, progress=progress
     )
-
-
-class RunLogger:
-    """TensorBoard (default) and wandb (when asked) scalars; tqdm progress bars."""
-
-    def __init__(self, cfg: RunConfig, out: Path):
-        self.cfg = cfg
-        self.tb = None
-        self.wandb = None
-        if cfg.log.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(out / "tb"))
-        if cfg.log.wandb:
-            try:
-                import wandb
-            except ImportError:
-                raise ConfigError(
-                    "log.wandb=true needs the wandb package: pip install 'spread-lil[wandb]'"
-                ) from None
-            self.wandb = wandb.init(project=cfg.log.wandb_project, config=cfg.to_dict(), dir=str(out))
-
-    def scalar(self, name: str, value: float, epoch: int, stage: int) -> None:
-        step = stage * 10_000 + epoch
-        if self.tb is not None:
-            self.tb.add_scalar(name, value, step)
-        if self.wandb is not None:
-            self.wandb.log({name: value, "stage": stage, "epoch": epoch})
-
-    def progress(self, iterable, desc: str):
-        if not self.cfg.log.progress:
-            return iterable
-        from tqdm.auto import tqdm
-
-        return tqdm(iterable, desc=desc, leave=False)
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-        if self.wandb is not None:
-            self.wandb.finish()
 
 
 def run_training(
