@@ -8,7 +8,8 @@
 #   ARCHIVE  results.json of finished runs, kept in the repository (default docs/results/grid22)
 #   SEEDS    default 0: the issue's budget (12 CPU-hours) fits one seed of the 12 runs
 # DISTILL: the distillation settings M2Distill and SPREAD share (the same rule for both, so the
-# comparison is fair), chosen by the diagnostics of docs/results/diag23; default below.
+# comparison is fair): distillation on the replayed windows (docs/results/diag23) with the feature
+# terms per element, which the 10-task calibration on tabletop_spatial chose (docs/findings.md §2.1).
 # Cost, measured in docs/training.md ("The 10-task grid"). Rerun the same command to resume:
 # finished runs (here or in ARCHIVE) are skipped, an interrupted one resumes from its checkpoint.
 set -euo pipefail
@@ -16,7 +17,7 @@ set -euo pipefail
 OUT="${1:-runs/grid22}"
 ARCHIVE="${2:-docs/results/grid22}"
 read -r -a SEEDS <<< "${SEEDS:-0}"
-DISTILL="${DISTILL:-algo.distill_on=replay}"
+DISTILL="${DISTILL:-algo.distill_on=replay algo.feature_reduction=mean algo.lambda_image=0.005 algo.lambda_text=0.005 algo.lambda_extra=0.005}"
 HERE="$(cd "$(dirname "$0")" && pwd)"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 SUITES=(tabletop_spatial tabletop_object tabletop_goal)
