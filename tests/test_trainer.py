@@ -130,6 +130,26 @@ def test_foreign_out_is_refused_with_how_to_force(tmp_path, demo_dir):
     assert json.loads((out / "config.json").read_text())["train"]["lr"] == 0.01
 
 
+def test_a_run_started_before_a_config_key_was_added_resumes(tmp_path, demo_dir):
+    """An older version's config.json lacks keys added since; their defaults are what it ran with."""
+    out = tmp_path / "run"
+    done = smoke("er", out, demo_dir)
+    saved = json.loads((out / "config.json").read_text())
+    del saved["device"]["sync_every"], saved["algo"]["distill_on"]  # as written before those keys
+    (out / "config.json").write_text(json.dumps(saved))
+    again = smoke("er", out, demo_dir)  # resumes (here: finds it complete) instead of refusing
+    assert again["success_matrix"] == done["success_matrix"]
+    assert json.loads((out / "config.json").read_text())["device"]["sync_every"] == 0  # made complete
+    saved["algo"]["distill_on"] = "replay"  # a value that is not the default is another run
+    (out / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(RunFolderError, match=r"algo.distill_on: 'replay' -> 'batch'"):
+        smoke("er", out, demo_dir)
+    saved["algo"]["retired_key"] = 1  # a key this code does not have: another run, said so
+    (out / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(RunFolderError, match=r"another configuration"):
+        smoke("er", out, demo_dir)
+
+
 def test_impossible_settings_fail_before_any_work(tmp_path):
     demo_dir = tmp_path / "never"
     with pytest.raises(ConfigError, match=r"algo.rank=17 is above the policy's feature size 16"):

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from spread.files import atomic_write_json
+from spread.training.config import ConfigError, from_dict
 from spread.training.run_lock import RunLock
 
 # what a run writes into OUT, and so what --force deletes (nothing else there is touched)
@@ -21,14 +22,16 @@ class RunFolderError(RuntimeError):
 def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None:
     """Make ``out`` hold the run whose resolved config is ``resolved``.
 
-    The same config: the run resumes there. Another one: ``RunFolderError`` naming what differs,
-    unless ``force``, which deletes the old run's files (never while another process trains it).
+    The same config (keys added to the code since the run started count as their defaults): the
+    run resumes there, and config.json is rewritten complete. Another one: ``RunFolderError``
+    naming what differs, unless ``force``, which deletes the old run's files (never while another
+    process trains it).
     """
     out = Path(out)
     config_path = out / "config.json"
     if config_path.is_file():
         try:
-            existing = json.loads(config_path.read_text())
+            existing = with_defaults(json.loads(config_path.read_text()))
         except json.JSONDecodeError:
             existing = None
         if existing != resolved:
@@ -48,6 +51,18 @@ def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None
         raise RunFolderError(f"{out} has a results.json but no config.json; pass --force to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(config_path, resolved)
+
+
+def with_defaults(config: Any) -> Any:
+    """A saved config with the keys added to the code since filled in with their defaults (which
+    is what that run used), so a run started by an older version resumes under a newer one. A
+    config that names a key the code no longer has is returned as it is (and so differs)."""
+    if not isinstance(config, dict):
+        return config
+    try:
+        return from_dict(config).to_dict()
+    except (ConfigError, TypeError, ValueError):
+        return config
 
 
 def config_diff(old: Any, new: dict) -> str:
