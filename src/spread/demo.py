@@ -24,7 +24,7 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 # tabletop_goal ("put the red cube in the basket", then "... on the plate": one object, a new
 # goal, which Sequential overwrites and replay keeps): 10 passes for the first task, trained once
 # and shared by the three methods (spread/training/first_stage.py), 5 for the second, evaluated at
-# epochs 0, 5 and 10 on 5 episodes in 5 worker processes. Measured figures: docs/report.md.
+# epochs 0, 5 and 10 on 5 episodes stepped in the demo's own process. Measured figures: docs/report.md.
 DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
@@ -40,7 +40,7 @@ DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
         "train.n_epochs=5",
         "eval.every=5",
         "eval.n_episodes=5",
-        "eval.n_envs=5",
+        "eval.n_envs=0",  # in this process: 5 episodes do not repay 5 worker starts (~3 s per evaluation)
         "eval.heldout_episodes=5",
     ),
     "smoke": (),
