@@ -22,9 +22,10 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 # 2-3x in speed), so about 8 on the one it was sized on. It keeps `quick`'s model and learning
 # rate (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2 tasks of tabletop_goal ("put
 # the red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
-# overwrites and replay keeps) from 40 demonstrations each: 10 passes for the first task, trained
+# overwrites and replay keeps) from 50 demonstrations each: 10 passes for the first task, trained
 # once and shared by the three methods (spread/training/first_stage.py), 5 for the second,
-# evaluated at epochs 0, 5 and 10 on 5 episodes in 5 worker processes. Measured: docs/report.md.
+# evaluated at epochs 0, 5 and 10 on 5 episodes of at most 150 steps in 5 worker processes.
+# Measured: docs/report.md.
 DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
@@ -41,7 +42,9 @@ DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
         "eval.every=5",
         "eval.n_episodes=5",
         "eval.n_envs=5",  # in this process instead, 5 failing episodes of 1 policy took longer
-        "data.n_demos=40",  # 80 % of the steps of 50 per pass, and 20 fewer demos to record
+        # successes take ~65 steps, a failure the benchmark's 250: cap the failures (40 demos
+        # instead of 50 learnt nothing in these passes)
+        "eval.max_steps=150",
         "eval.heldout_episodes=5",
     ),
     "smoke": (),
