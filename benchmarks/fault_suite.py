@@ -539,7 +539,9 @@ def plan_kills(rng: random.Random, n_kills: int) -> list[Aim]:
             gap = rng.choice(epochs + ends)
             aims.append(Aim(phase, gap, rng.uniform(*((0.05, 0.6) if gap in ends else (0.5, 0.85)))))
         elif phase == "checkpoint write":
-            aims.append(Aim(phase, rng.randrange(N_TASKS * (N_EPOCHS + 2)), 1.0))
+            # not the run's last two checkpoints: the process ends a moment after them, so a kill
+            # aimed there finds the run finished (checkpoint writes take milliseconds here)
+            aims.append(Aim(phase, rng.randrange(N_TASKS * (N_EPOCHS + 2) - 2), 1.0))
         else:
             aims.append(Aim(phase, -1, rng.random()))
     ahead = sorted((a for a in aims if a.gap >= 0), key=lambda a: (a.gap, a.fraction))
