@@ -18,6 +18,7 @@ stage is trained again, which rewrites it.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import warnings
@@ -36,6 +37,7 @@ class FirstStageWarning(UserWarning):
     pass
 
 
+@functools.cache  # read once per process: a run computes its key before and after its first stage
 def source_digest() -> str:
     """sha256 over this package's Python source (paths and bytes)."""
     root = Path(spread.__file__).parent
