@@ -390,6 +390,14 @@ def test_long_preset_is_quick_over_the_whole_stream():
     assert (long.policy.size, long.data.image_size, long.train.lr) == (quick.policy.size, 32, quick.train.lr)
 
 
+def test_libero_cpu_preset_is_quick_at_64_px_on_three_tasks():
+    quick, cpu = (resolve_config("libero_object", "spread", 0, preset) for preset in ("quick", "libero-cpu"))
+    assert (cpu.data.image_size, cpu.train.translation, cpu.protocol.n_tasks) == (64, 4, 3)
+    assert (cpu.eval.n_episodes, cpu.eval.max_steps, cpu.algo.n_memories) == (10, 300, 1000)
+    assert (cpu.train.first_stage_epochs, cpu.train.n_epochs) == (15, 10)
+    assert (cpu.policy.size, cpu.train.lr, cpu.algo.rank) == (quick.policy.size, quick.train.lr, quick.algo.rank)
+
+
 def test_the_trainers_step_learns_a_batch(tmp_path, demo_dir):
     """Trainer.train_step (clipping, schedule, guard, the method's hooks) lowers the BC loss of a batch."""
     from spread.training.guards import FiniteGuard

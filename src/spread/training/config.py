@@ -8,6 +8,7 @@ Presets:
   ``paper``  LIBERO's training defaults and the SPREAD paper's per-suite loss weights.
   ``quick``  a laptop CPU on the tabletop suites: small policy, 32x32 images, 3 tasks, few epochs.
   ``long``   ``quick`` over all 10 tasks of a suite with a LIBERO-proportioned replay memory.
+  ``libero-cpu``  the first 3 tasks of a real LIBERO suite at 64 px in about 3 hours on 2 cores.
   ``smoke``  the smallest run that still exercises every stage (seconds).
 
 The ``algo`` section is built from the settings groups the methods declare
@@ -269,6 +270,20 @@ PRESETS: dict[str, dict[str, Any]] = {
         "algo.n_memories": 500,
         "train.first_stage_epochs": 25,
         "train.n_epochs": 5,
+    },
+    # real LIBERO on a 2-core laptop CPU: 64 px (rendering costs the same at any size, the policy
+    # 2.5x more per step than at 32 px), 3 tasks, evaluation cut to what 3 hours allow
+    "libero-cpu": {
+        **_QUICK,
+        "data.image_size": 64,
+        "train.translation": 4,  # of 64 px, LIBERO's 8 of 128
+        "algo.n_memories": 1000,  # LIBERO's
+        "train.first_stage_epochs": 15,
+        "train.n_epochs": 10,
+        "eval.n_episodes": 10,
+        "eval.max_steps": 300,  # twice a scripted demonstration's ~150 steps (LIBERO: 600)
+        "eval.n_envs": 2,
+        "protocol.n_tasks": 3,
     },
     # every stage once, in seconds
     "smoke": {
