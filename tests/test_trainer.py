@@ -395,7 +395,8 @@ def test_libero_cpu_preset_is_quick_at_64_px_on_three_tasks():
     assert (cpu.data.image_size, cpu.train.translation, cpu.protocol.n_tasks) == (64, 4, 3)
     assert (cpu.eval.n_episodes, cpu.eval.max_steps, cpu.algo.n_memories) == (10, 300, 1000)
     assert (cpu.train.first_stage_epochs, cpu.train.n_epochs) == (15, 10)
-    assert (cpu.policy.size, cpu.train.lr, cpu.algo.rank) == (quick.policy.size, quick.train.lr, quick.algo.rank)
+    shared = ("policy", "size"), ("train", "lr"), ("algo", "rank")
+    assert all(getattr(getattr(cpu, a), b) == getattr(getattr(quick, a), b) for a, b in shared)
 
 
 def test_the_trainers_step_learns_a_batch(tmp_path, demo_dir):
