@@ -4,7 +4,7 @@
 
 The runs are the schema-correct fixtures of tests/test_report.py (made-up success matrices in
 which each method keeps a fixed fraction of a task per later step), so the figures show what
-`spread report` draws, not measured results. Measured figures come from `spread demo` or
+`spread report` draws, not measured results. Measured figures come from `spread quickstart` or
 experiments/validate_pipeline.sh.
 """
 

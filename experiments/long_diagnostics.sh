@@ -11,7 +11,7 @@
 # Usage: experiments/long_diagnostics.sh [OUT] [extra `spread sweep` flags, e.g. --backend ray]
 # Idempotent: rerun the same command to resume. Record the demos first (two recorders of one
 # file wait for each other, but recording once is cheaper):
-#   spread demos --benchmark tabletop_spatial --out OUT/demos --num-demos 50 --image-size 32 --tasks 0,1,2
+#   spread record --benchmark tabletop_spatial --out OUT/demos --num-demos 50 --image-size 32 --tasks 0,1,2
 # Cost, measured in docs/results/diag21 (two runs side by side, one thread each): ER ~38 min,
 # SPREAD ~45 min per run; 2 seeds x (4 SPREAD variants + 3 ranks) + 2 x 4 ER/Multitask runs.
 # Two workers therefore need about 8 hours.

@@ -33,7 +33,16 @@ def test_every_command_module_has_the_dispatch_interface():
         assert callable(module.add_arguments) and callable(module.run), module_name
 
 
-def test_smoke_renders_and_steps_the_default_benchmark(capsys):
+def test_the_old_command_names_still_run_and_say_the_new_one(capsys):
+    from spread.cli import ALIASES
+
+    assert set(ALIASES.values()) <= set(COMMANDS)
     assert main(["smoke"]) == 0
+    captured = capsys.readouterr()
+    assert "now `spread selftest`" in captured.err and "10 env steps OK" in captured.out
+
+
+def test_selftest_renders_and_steps_the_default_benchmark(capsys):
+    assert main(["selftest"]) == 0
     out = capsys.readouterr().out
     assert "tabletop_object: 10 tasks" in out and "10 env steps OK" in out

@@ -482,7 +482,7 @@ def test_a_failure_inside_a_recording_worker_is_one_line(tmp_path, capsys):
     assert main([*argv, "--tasks", "0", "--workers", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(
-        "spread demos: error: recording tabletop_object task 0 "
+        "spread record: error: recording tabletop_object task 0 "
     )
     assert "IsADirectoryError" in err
 

@@ -1,4 +1,4 @@
-"""`spread demos`: record scripted expert demonstrations into LIBERO-format HDF5 files.
+"""`spread record`: record scripted expert demonstrations into LIBERO-format HDF5 files.
 
 For each task, the benchmark's scripted expert (``bench.expert(k)``) is rolled out from the
 task's *demonstration* init states (``env.reset(options={"init_state": i, "split": "demo"})``, a

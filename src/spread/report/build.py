@@ -32,7 +32,7 @@ class Report:
     notes: list[str] = field(default_factory=list)
 
     def markdown_tables(self) -> str:
-        """Every main table as Markdown (what `spread report` and `spread demo` print)."""
+        """Every main table as Markdown (what `spread report` and `spread quickstart` print)."""
         return "\n".join(to_markdown(g.main) for g in self.groups)
 
 

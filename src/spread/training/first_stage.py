@@ -5,7 +5,7 @@ one configuration and seed they produce it bit for bit alike, and only what foll
 run given a cache folder saves what its first stage produced (the kept policy, its epoch, the
 curves and losses, and every random state as the stage left it); a later run whose key matches
 loads that instead of training, and from there runs exactly as if it had trained it
-(tests/test_first_stage.py compares the two results.json). That is a third of `spread demo` and
+(tests/test_first_stage.py compares the two results.json). That is a third of `spread quickstart` and
 about a fifth of a `long` run.
 
 The key is everything that can change the first stage: the whole config except its ``algo``

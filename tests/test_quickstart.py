@@ -1,4 +1,4 @@
-"""`spread demo` end to end with the smoke preset: demos, three methods, the report; then reuse."""
+"""`spread quickstart` end to end with the smoke preset: demos, three methods, the report; then reuse."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from spread.benchmarks import demo_cache_name
 from spread.cli import main
-from spread.demo import DEMO_ALGOS, DEMO_BENCHMARK
+from spread.quickstart import DEMO_ALGOS, DEMO_BENCHMARK
 from spread.report.aggregate import method_name
 
 pytestmark = pytest.mark.timeout(600)
@@ -23,7 +23,7 @@ def _headless(monkeypatch) -> None:
 
 def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, capsys) -> None:
     out, data = tmp_path / "demo", tmp_path / "data"
-    assert main(["demo", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
+    assert main(["quickstart", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
     printed = capsys.readouterr().out
     assert "Table I" in printed and "preset smoke" in printed
     for algo in DEMO_ALGOS:
@@ -47,19 +47,19 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     capsys.readouterr()
 
     stamps = {p: p.stat().st_mtime_ns for p in demo_files}
-    assert main(["demo", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
+    assert main(["quickstart", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
     again = capsys.readouterr().out
     assert "3 already complete, 0 to run" in again
     assert {p: p.stat().st_mtime_ns for p in demo_files} == stamps  # demos reused, not re-recorded
 
 
 def test_demo_refuses_a_benchmark_without_scripted_demos(tmp_path: Path, capsys) -> None:
-    assert main(["demo", "--benchmark", "libero_object", "--out", str(tmp_path)]) == 2
+    assert main(["quickstart", "--benchmark", "libero_object", "--out", str(tmp_path)]) == 2
     assert "not an embedded benchmark" in capsys.readouterr().err
 
 
 def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
-    import spread.demo as demo
+    import spread.quickstart as demo
 
     assert 0.0 <= demo.busy_cores(0.05) <= (os.cpu_count() or 1) + 1e-9
     monkeypatch.setattr(demo.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
@@ -74,7 +74,7 @@ def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
 def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     tmp_path: Path, capsys, monkeypatch
 ) -> None:
-    import spread.demo as demo
+    import spread.quickstart as demo
     from spread.sweep import RunSpec
 
     specs = [

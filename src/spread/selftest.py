@@ -1,4 +1,4 @@
-"""`spread smoke`: a few-second check that the installation works (imports, torch, MuJoCo render)."""
+"""`spread selftest`: a few-second check that the installation works (imports, torch, MuJoCo render)."""
 
 from __future__ import annotations
 

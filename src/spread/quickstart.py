@@ -1,4 +1,4 @@
-"""`spread demo`: the quick start — demonstrations, a short Sequential / ER / SPREAD comparison, a report.
+"""`spread quickstart`: demonstrations, a short Sequential / ER / SPREAD comparison, a report.
 
 On a fresh machine it records scripted demonstrations of the embedded benchmark (or reuses them),
 learns a short task stream with each method, evaluates, prints the FWT / NBT / AUC table and writes
@@ -29,7 +29,7 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
-# and start-up add to the bare training steps it times (docs/report.md, "spread demo"), and the
+# and start-up add to the bare training steps it times (docs/report.md, "spread quickstart"), and the
 # seconds to record one demonstration.
 WINDOWS_PER_DEMO = {"tabletop_goal": 65, "tabletop_object": 74, "tabletop_spatial": 69}
 OVERHEAD = 1.5
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.benchmark.startswith("tabletop_"):
         print(
-            f"spread demo: error: {args.benchmark!r} is not an embedded benchmark; the demo records "
+            f"spread quickstart: error: {args.benchmark!r} is not an embedded benchmark; the demo records "
             "scripted demonstrations, so use tabletop_object, tabletop_spatial or tabletop_goal",
             file=sys.stderr,
         )
@@ -97,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(threads)  # the trainer keeps it (device.num_threads=0 = leave torch's setting)
     start = time.perf_counter()
     print(
-        f"spread demo: {', '.join(DEMO_ALGOS)} on {args.benchmark} (preset {args.preset}, seed {args.seed}); "
+        f"spread quickstart: {', '.join(DEMO_ALGOS)} on {args.benchmark} "
+        f"(preset {args.preset}, seed {args.seed}); "
         f"runs in {out / 'runs'}, demonstrations in {args.data or out / 'demos'}"
     )
     if args.preset == "quick":
@@ -112,11 +113,11 @@ def run(args: argparse.Namespace) -> int:
     except SweepError as err:
         if debug_enabled():
             raise
-        print(f"spread demo: error: {err}", file=sys.stderr)
+        print(f"spread quickstart: error: {err}", file=sys.stderr)
         return 2
     finished = [o.spec.run_dir(out / "runs") for o in result.outcomes if o.state != "failed"]
     if not finished:
-        print("spread demo: every run failed; see the errors above", file=sys.stderr)
+        print("spread quickstart: every run failed; see the errors above", file=sys.stderr)
         return 1
     report = build_report(finished, out / "report")
     print()
@@ -126,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         "forgotten (lower is better). AUC: both together (higher is better)."
     )
     print(f"full report (tables, figures): {report.index}")
-    print(f"spread demo: done in {(time.perf_counter() - start) / 60:.1f} min")
+    print(f"spread quickstart: done in {(time.perf_counter() - start) / 60:.1f} min")
     return 1 if result.failed else 0
 
 
