@@ -77,7 +77,6 @@ def train_steps(policy, method, ctx, optimizer, n_steps=2):
 def run_two_stages(algo: str, overrides=()):
     cfg, policy, method, ctx = make_setup(algo, overrides)
     ctx.stage_batches = lambda: batches_of(ctx)
-    ctx.finetune = None
     log = []
     for stage in (0, 1):
         ctx.stage = stage

@@ -317,18 +317,18 @@ def test_packnet_keeps_its_finetuned_policy_and_schedules_the_finetuning(tmp_pat
         return 0.0
 
     monkeypatch.setattr(Trainer, "_selection_eval", tied_scores)
-    real_finetune, real_optimizer = Trainer._finetune, Trainer.make_optimizer
+    real_finetune, real_optimizer = Trainer._post_task_phase, Trainer.make_optimizer
 
-    def finetune(self, n_epochs):
+    def finetune(self, stage, n_epochs):
         pruned = {k: v.clone() for k, v in self.policy.state_dict().items()}
-        real_finetune(self, n_epochs)
+        real_finetune(self, stage, n_epochs)
         kept.append(any(not torch.equal(v, pruned[k]) for k, v in self.policy.state_dict().items()))
 
     def make_optimizer(self, n_epochs, fresh_policy=False):
         schedules.append(n_epochs)
         return real_optimizer(self, n_epochs, fresh_policy)
 
-    monkeypatch.setattr(Trainer, "_finetune", finetune)
+    monkeypatch.setattr(Trainer, "_post_task_phase", finetune)
     monkeypatch.setattr(Trainer, "make_optimizer", make_optimizer)
     overrides = ["train.n_epochs=3", "algo.post_prune_epochs=2", "eval.every=5", "protocol.n_tasks=1"]
     smoke("packnet", tmp_path / "run", demo_dir, *overrides)

@@ -8,7 +8,10 @@ A ``Part`` implements any of a handful of hooks (each a no-op by default):
   ``after_backward(ctx)``             edit gradients (PackNet freezes other tasks' weights)
   ``after_step(ctx)``                 edit parameters (PackNet restores frozen weights)
   ``end_task(ctx)``                   after the stage's best checkpoint is reloaded (teacher
-                                      snapshot, Fisher update, prune + finetune, memory update)
+                                      snapshot, Fisher update, prune, memory update)
+  ``post_task_epochs(ctx)``           epochs of a second phase the loop then trains, with a fresh
+                                      optimizer and its own model selection (PackNet: finetune
+                                      the weights left after pruning); 0 = none
   ``eval_policy(policy, stage, ctx)`` the policy that serves a task learned in ``stage``
   ``state_dict()`` / ``load_state_dict(state, ctx)``   what a resumed run needs
 
@@ -54,9 +57,6 @@ class TrainContext:
     step: int = 0
     # set by replay each step: where the replayed windows begin in the step's batch (None: no replay)
     replay_start: int | None = None
-    # set by the trainer: train the current stage for n more epochs with a fresh optimizer and
-    # model selection by evaluation (PackNet's post-prune finetuning)
-    finetune: Callable[[int], None] | None = None
     # set by the trainer: one pass of (augmented, policy-ready) batches of the current stage
     stage_batches: Callable[[], Any] | None = None
 
@@ -89,6 +89,9 @@ class Part:
 
     def end_task(self, ctx: TrainContext) -> None:
         pass
+
+    def post_task_epochs(self, ctx: TrainContext) -> int:
+        return 0
 
     def eval_policy(self, policy: torch.nn.Module, stage: int, ctx: TrainContext) -> torch.nn.Module:
         return policy
@@ -151,6 +154,9 @@ class Method:
     def end_task(self, ctx: TrainContext) -> None:
         for part in self.parts:
             part.end_task(ctx)
+
+    def post_task_epochs(self, ctx: TrainContext) -> int:
+        return sum(part.post_task_epochs(ctx) for part in self.parts)
 
     def eval_policy(self, policy: torch.nn.Module, stage: int, ctx: TrainContext) -> torch.nn.Module:
         for part in self.parts:

@@ -413,8 +413,9 @@ class PackNet(Part):
     def end_task(self, ctx: TrainContext) -> None:
         self.prune(ctx)
         self._snapshot(ctx)  # pruned weights are now frozen at 0
-        if self.post_prune_epochs and ctx.finetune is not None:
-            ctx.finetune(self.post_prune_epochs)
+
+    def post_task_epochs(self, ctx: TrainContext) -> int:
+        return self.post_prune_epochs  # the finetuning, with the masks of this stage
 
     def eval_policy(self, policy: nn.Module, stage: int, ctx: TrainContext) -> nn.Module:
         if not self.masks or not self._has_later(stage):

@@ -29,6 +29,7 @@ import random
 import signal
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +151,19 @@ def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
 # ----------------------------------------------------------------------------------- the trainer
 
 
+@dataclass(frozen=True)
+class Selection:
+    """Model selection so far in a phase: the best score, its epoch, and that policy's weights."""
+
+    score: float
+    epoch: int
+    state: dict | None
+
+    def progress(self, stage: int, epoch: int) -> dict:
+        """The checkpoint's record of where the stage stands after ``epoch``."""
+        return {"stage": stage, "epoch": epoch, "best_score": self.score, "best_epoch": self.epoch}
+
+
 class Trainer:
     """Learns the task stream of ``cfg`` into ``out``; ``run()`` returns the results dict."""
 
@@ -256,7 +270,6 @@ class Trainer:
         self.stream = BatchStream(1, cfg.train.batch_size, cfg.seed + 2)
         self.ctx = TrainContext(policy=self.policy, algo=cfg.algo, device=self.device, seed=cfg.seed)
         self.ctx.task_datasets = [[self.task_datasets[k] for k in stage] for stage in self.stages]
-        self.ctx.finetune = self._finetune
         self.ctx.stage_batches = self.stage_batches
         self.store = CheckpointStore(self.out / "checkpoints")
         probe_ds = self.stage_dataset(0)
@@ -496,26 +509,17 @@ class Trainer:
         warmup = 0 if (fresh_policy and not t.warmup_first_stage) else t.warmup_steps
         return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, warmup)
 
-    def _finetune(self, n_epochs: int) -> None:
-        """PackNet's post-prune finetuning: fresh optimizer, best-by-evaluation, not in the curves.
+    def _post_task_phase(self, stage: int, n_epochs: int) -> None:
+        """The second phase a part asked for (PackNet's post-prune finetuning), not in the curves.
 
-        As LIBERO's PackNet: the pruned policy before finetuning is never a candidate (its best
-        score starts at -1), so a finetuned epoch is always what the stage keeps; the cosine
-        schedule spans the finetuning's own epochs.
+        As LIBERO's PackNet: a fresh optimizer whose cosine spans the phase's own epochs, and the
+        policy it starts from is never a candidate (its best score starts at -1), so an epoch of
+        the phase is always what the stage keeps.
         """
-        stage = self.ctx.stage
         optimizer, schedule = self.make_optimizer(n_epochs)
-        best_score, best_state = -1.0, None
-        for epoch in range(1, n_epochs + 1):
-            self.train_epoch(optimizer, schedule, epoch)
-            self._record_audit(stage, epoch, phase=1)
-            if is_eval_epoch(epoch, n_epochs, self.cfg.eval.every):
-                score = self._selection_eval(stage, epoch, record=False, phase=1)
-                if score > best_score:
-                    best_score, best_state = score, copy.deepcopy(self.policy.state_dict())
-            schedule.after_epoch()
-        if best_state is not None:
-            self.policy.load_state_dict(best_state)
+        best = self._train_phase(stage, n_epochs, optimizer, schedule, Selection(-1.0, 0, None), phase=1)
+        if best.state is not None:
+            self.policy.load_state_dict(best.state)
 
     def _record_audit(self, stage: int, epoch: int, phase: int = 0) -> None:
         summary = self.audit.epoch_summary()
@@ -602,6 +606,50 @@ class Trainer:
             self.logger.close()
         return self.results
 
+    def _train_phase(
+        self,
+        stage: int,
+        n_epochs: int,
+        optimizer,
+        schedule: TaskSchedule,
+        best: Selection,
+        first_epoch: int = 1,
+        partial: dict | None = None,
+        phase: int = 0,
+    ) -> Selection:
+        """Train epochs ``first_epoch..n_epochs`` of a stage, evaluating on LIBERO's schedule; the
+        best evaluated policy (LIBERO's model selection, or the last under ``eval.keep=last``).
+
+        Phase 0, the stage's own, records losses and curves and checkpoints every epoch, so a
+        stopped run resumes inside it; a part's post-task phase (1) only selects.
+        """
+        cfg, main = self.cfg, phase == 0
+        losses = self.results["losses"].setdefault(str(stage), {})
+        epochs = range(first_epoch, n_epochs + 1)
+        if main:
+            epochs = self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}")
+        for epoch in epochs:
+            try:
+                means = self.train_epoch(optimizer, schedule, epoch, partial, stoppable=main)
+            except StopAtStep as stop:
+                progress = {**best.progress(stage, epoch - 1), "partial": stop.partial}
+                self._checkpoint(progress, optimizer, schedule, best.state)
+                self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
+            partial = None
+            for name, value in means.items() if main else ():
+                losses.setdefault(name, []).append(value)
+                self.logger.scalar(f"loss/{name}", value, epoch, stage)
+            self._record_audit(stage, epoch, phase=phase)
+            if is_eval_epoch(epoch, n_epochs, cfg.eval.every):
+                score = self._selection_eval(stage, epoch, record=main, phase=phase)
+                if score > best.score or (cfg.eval.keep == "last" and epoch == n_epochs):
+                    best = Selection(score, epoch, copy.deepcopy(self.policy.state_dict()))
+            schedule.after_epoch()
+            if main:
+                self._checkpoint(best.progress(stage, epoch), optimizer, schedule, best.state)
+                self._stop_if_requested(f"after epoch {epoch} of stage {stage}")
+        return best
+
     def _run_stage(self, stage: int, progress: dict | None, state: dict | None) -> None:
         cfg = self.cfg
         n_epochs = (cfg.train.first_stage_epochs if stage == 0 else 0) or cfg.train.n_epochs
@@ -613,44 +661,22 @@ class Trainer:
             self.method.start_task(self.ctx)
             if cfg.train.zero_shot_pass:
                 self._zero_shot_pass()
-            best_score = self._selection_eval(stage, 0, record=True)
-            best_epoch, best_state = 0, copy.deepcopy(self.policy.state_dict())
-            first_epoch = 1
-            progress = {"stage": stage, "epoch": 0, "best_score": best_score, "best_epoch": 0}
-            self._checkpoint(progress, optimizer, schedule, best_state)
+            score = self._selection_eval(stage, 0, record=True)
+            best = Selection(score, 0, copy.deepcopy(self.policy.state_dict()))
+            first_epoch, partial = 1, None
+            self._checkpoint(best.progress(stage, 0), optimizer, schedule, best.state)
             self._stop_if_requested(f"after the epoch-0 evaluation of stage {stage}")
         else:
             optimizer.load_state_dict(state["optimizer"])
             schedule.load_state_dict(state["scheduler"])
             best_state = {k: v.to(self.device) for k, v in state["best_policy"].items()}
-            best_score, best_epoch = progress["best_score"], progress["best_epoch"]
+            best = Selection(progress["best_score"], progress["best_epoch"], best_state)
             first_epoch = progress["epoch"] + 1
-        partial = progress.pop("partial", None)  # an epoch a signal interrupted
-        losses = self.results["losses"].setdefault(str(stage), {})
-        epochs = range(first_epoch, n_epochs + 1)
-        for epoch in self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}"):
-            try:
-                means = self.train_epoch(optimizer, schedule, epoch, partial, stoppable=True)
-            except StopAtStep as stop:
-                self._checkpoint({**progress, "partial": stop.partial}, optimizer, schedule, best_state)
-                self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
-            partial = None
-            for name, value in means.items():
-                losses.setdefault(name, []).append(value)
-                self.logger.scalar(f"loss/{name}", value, epoch, stage)
-            self._record_audit(stage, epoch)
-            if is_eval_epoch(epoch, n_epochs, cfg.eval.every):
-                score = self._selection_eval(stage, epoch, record=True)
-                if score > best_score or (cfg.eval.keep == "last" and epoch == n_epochs):
-                    best_score, best_epoch = score, epoch
-                    best_state = copy.deepcopy(self.policy.state_dict())
-            schedule.after_epoch()
-            progress = {"stage": stage, "epoch": epoch, "best_score": best_score, "best_epoch": best_epoch}
-            self._checkpoint(progress, optimizer, schedule, best_state)
-            self._stop_if_requested(f"after epoch {epoch} of stage {stage}")
+            partial = progress.get("partial")  # an epoch a signal interrupted
+        best = self._train_phase(stage, n_epochs, optimizer, schedule, best, first_epoch, partial)
         if stage == 0:
-            self._save_first_stage(best_state, best_epoch)
-        self._end_stage(stage, best_state, best_epoch)
+            self._save_first_stage(best.state, best.epoch)
+        self._end_stage(stage, best.state, best.epoch)
         self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
 
     # -- the first stage shared between methods (first_stage.py) --------------------------------
@@ -703,6 +729,9 @@ class Trainer:
         for position in self.stages[stage]:
             self.results["best_epochs"][position] = best_epoch
         self.method.end_task(self.ctx)
+        post_task_epochs = self.method.post_task_epochs(self.ctx)
+        if post_task_epochs:
+            self._post_task_phase(stage, post_task_epochs)
         seen = [p for s in self.stages[: stage + 1] for p in s]
         stage_of = {p: s for s, members in enumerate(self.stages) for p in members}
         row = {}
