@@ -376,25 +376,10 @@ def evaluate(
     """
     started = time.perf_counter()
     task = bench.task(task_index)
-    n_init = len(bench.init_states(task_index))
-    if init_state_ids is None:
-        init_state_ids = range(min(n_episodes, n_init))
-    init_ids = [int(i) for i in init_state_ids]
-    if not init_ids:
-        raise ValueError("no init states to evaluate")
-    bad = [i for i in init_ids if not 0 <= i < n_init]
-    if bad:
-        raise ValueError(f"{bench.name} task {task_index} has init states 0..{n_init - 1}; got {bad}")
-    max_steps = int(bench.max_steps if max_steps is None else max_steps)
-    settle_steps = int(bench.settle_steps if settle_steps is None else settle_steps)
-    if max_steps < 1 or settle_steps < 0 or n_workers < 0:
-        raise ValueError(
-            f"need max_steps >= 1, settle_steps >= 0, n_workers >= 0; got "
-            f"{max_steps}, {settle_steps}, {n_workers}"
-        )
+    init_ids, max_steps, settle_steps = _episode_plan(
+        bench, task_index, init_state_ids, n_episodes, max_steps, settle_steps, n_workers
+    )
     env_kwargs = dict(env_kwargs or {})
-    video_set = set(video_episodes)
-    flip = getattr(bench, "image_convention", "upright") == "flipped"
 
     def where(episode: int | None) -> str:
         text = f"{bench.name} task {task_index} ({task.name})"
@@ -405,66 +390,14 @@ def evaluate(
         in_process, cached = local_env(bench, task_index, image_size, env_kwargs)
         slots: list = [_LocalSlot(in_process)]
     else:
-        blob = pickle.dumps(bench)
-        key = _bench_key(blob, task_index, image_size, env_kwargs)
-        workers = (pool or shared_pool()).acquire(min(n_workers, len(init_ids)))
-        slots = [_RemoteSlot(w) for w in workers]
-        stale = [slot for slot in slots if slot.worker.env_key != key]
-        make_args = (key, blob, task_index, image_size, env_kwargs)
-        _run_on(stale, [None] * len(stale), where, "make env", lambda slot, _: slot.start_make(make_args))
-        for slot in stale:
-            slot.worker.env_key = key
-
+        n_slots = min(n_workers, len(init_ids))
+        slots = _remote_slots(bench, task_index, image_size, env_kwargs, n_slots, pool, where)
     if hasattr(policy_fn, "reset"):
         policy_fn.reset()
-    successes = [False] * len(init_ids)
-    lengths = [0] * len(init_ids)
-    videos: dict[int, list[np.ndarray]] = {e: [] for e in video_set if 0 <= e < len(init_ids)}
-    pending = deque(range(len(init_ids)))
-    running: list[int | None] = [None] * len(slots)  # episode per slot
-    observations: list[dict | None] = [None] * len(slots)
-    calls = 0
+    flip = getattr(bench, "image_convention", "upright") == "flipped"
+    episodes = _Episodes(init_ids, video_episodes, flip)
     try:
-        while True:
-            # give every free slot the next pending episode; resets run in parallel
-            starting = [i for i, ep in enumerate(running) if ep is None][: len(pending)]
-            for i in starting:
-                running[i] = pending.popleft()
-            reset_obs = _run_on(
-                [slots[i] for i in starting],
-                [running[i] for i in starting],
-                where,
-                "reset",
-                lambda slot, ep: slot.start_reset(init_ids[ep], settle_steps, seed),
-            )
-            for i, obs in zip(starting, reset_obs):
-                observations[i] = obs
-                _record_frame(videos, running[i], obs, flip)
-            active = [i for i, ep in enumerate(running) if ep is not None]
-            if not active:
-                break
-            batch = _stack_obs([observations[i] for i in active])
-            batch["episode"] = np.array([running[i] for i in active], dtype=np.int64)
-            batch["step"] = np.array([lengths[running[i]] for i in active], dtype=np.int64)
-            batch["init_state"] = np.array([init_ids[running[i]] for i in active], dtype=np.int64)
-            actions = _check_actions(policy_fn(batch), len(active))
-            calls += 1
-            action_of = {running[i]: action for i, action in zip(active, actions)}
-            outcomes = _run_on(
-                [slots[i] for i in active],
-                [running[i] for i in active],
-                where,
-                "step",
-                lambda slot, ep, action_of=action_of: slot.start_step(action_of[ep]),
-            )
-            for i, (obs, success, done) in zip(active, outcomes):
-                episode = running[i]
-                observations[i] = obs
-                lengths[episode] += 1
-                _record_frame(videos, episode, obs, flip)
-                if success or done or lengths[episode] >= max_steps:
-                    successes[episode] = success
-                    running[i] = None
+        calls = _run_lockstep(policy_fn, slots, episodes, settle_steps, max_steps, seed, where)
     except BaseException as exc:
         if in_process is not None and cached:
             _drop_local_env()  # an env that failed (or was interrupted) mid-episode is not reused
@@ -481,12 +414,113 @@ def evaluate(
     return EvalResult(
         task_index=task_index,
         init_state_ids=init_ids,
-        successes=successes,
-        lengths=lengths,
+        successes=episodes.successes,
+        lengths=episodes.lengths,
         steps=calls,
         wall_s=time.perf_counter() - started,
-        videos={e: np.stack(frames) for e, frames in videos.items() if frames},
+        videos={e: np.stack(frames) for e, frames in episodes.videos.items() if frames},
     )
+
+
+def _episode_plan(
+    bench, task_index: int, init_state_ids, n_episodes: int, max_steps, settle_steps, n_workers: int
+) -> tuple[list[int], int, int]:
+    """The init states to run (checked against the task's) and the episode budget, or a ValueError."""
+    n_init = len(bench.init_states(task_index))
+    if init_state_ids is None:
+        init_state_ids = range(min(n_episodes, n_init))
+    init_ids = [int(i) for i in init_state_ids]
+    if not init_ids:
+        raise ValueError("no init states to evaluate")
+    bad = [i for i in init_ids if not 0 <= i < n_init]
+    if bad:
+        raise ValueError(f"{bench.name} task {task_index} has init states 0..{n_init - 1}; got {bad}")
+    max_steps = int(bench.max_steps if max_steps is None else max_steps)
+    settle_steps = int(bench.settle_steps if settle_steps is None else settle_steps)
+    if max_steps < 1 or settle_steps < 0 or n_workers < 0:
+        raise ValueError(
+            f"need max_steps >= 1, settle_steps >= 0, n_workers >= 0; got "
+            f"{max_steps}, {settle_steps}, {n_workers}"
+        )
+    return init_ids, max_steps, settle_steps
+
+
+def _remote_slots(bench, task_index, image_size, env_kwargs, n_slots, pool, where) -> list:
+    """Pool workers holding this task's env (built where a worker holds another one)."""
+    blob = pickle.dumps(bench)
+    key = _bench_key(blob, task_index, image_size, env_kwargs)
+    workers = (pool or shared_pool()).acquire(n_slots)
+    slots = [_RemoteSlot(w) for w in workers]
+    stale = [slot for slot in slots if slot.worker.env_key != key]
+    make_args = (key, blob, task_index, image_size, env_kwargs)
+    _run_on(stale, [None] * len(stale), where, "make env", lambda slot, _: slot.start_make(make_args))
+    for slot in stale:
+        slot.worker.env_key = key
+    return slots
+
+
+class _Episodes:
+    """Per-episode outcomes of one evaluation: success, length, and the frames of filmed episodes."""
+
+    def __init__(self, init_ids: list[int], video_episodes: Iterable[int], flip: bool):
+        self.init_ids, self.flip = init_ids, flip
+        self.successes = [False] * len(init_ids)
+        self.lengths = [0] * len(init_ids)
+        self.videos: dict[int, list[np.ndarray]] = {
+            e: [] for e in set(video_episodes) if 0 <= e < len(init_ids)
+        }
+
+    def record_frame(self, episode: int, obs: dict) -> None:
+        _record_frame(self.videos, episode, obs, self.flip)
+
+
+def _run_lockstep(policy_fn, slots, episodes: _Episodes, settle_steps, max_steps, seed, where) -> int:
+    """Run every episode, one per slot at a time, all running ones stepped together; the policy calls."""
+    init_ids = episodes.init_ids
+    pending = deque(range(len(init_ids)))
+    running: list[int | None] = [None] * len(slots)  # episode per slot
+    observations: list[dict | None] = [None] * len(slots)
+    calls = 0
+    while True:
+        # give every free slot the next pending episode; resets run in parallel
+        starting = [i for i, ep in enumerate(running) if ep is None][: len(pending)]
+        for i in starting:
+            running[i] = pending.popleft()
+        reset_obs = _run_on(
+            [slots[i] for i in starting],
+            [running[i] for i in starting],
+            where,
+            "reset",
+            lambda slot, ep: slot.start_reset(init_ids[ep], settle_steps, seed),
+        )
+        for i, obs in zip(starting, reset_obs):
+            observations[i] = obs
+            episodes.record_frame(running[i], obs)
+        active = [i for i, ep in enumerate(running) if ep is not None]
+        if not active:
+            return calls
+        batch = _stack_obs([observations[i] for i in active])
+        batch["episode"] = np.array([running[i] for i in active], dtype=np.int64)
+        batch["step"] = np.array([episodes.lengths[running[i]] for i in active], dtype=np.int64)
+        batch["init_state"] = np.array([init_ids[running[i]] for i in active], dtype=np.int64)
+        actions = _check_actions(policy_fn(batch), len(active))
+        calls += 1
+        action_of = {running[i]: action for i, action in zip(active, actions)}
+        outcomes = _run_on(
+            [slots[i] for i in active],
+            [running[i] for i in active],
+            where,
+            "step",
+            lambda slot, ep, action_of=action_of: slot.start_step(action_of[ep]),
+        )
+        for i, (obs, success, done) in zip(active, outcomes):
+            episode = running[i]
+            observations[i] = obs
+            episodes.lengths[episode] += 1
+            episodes.record_frame(episode, obs)
+            if success or done or episodes.lengths[episode] >= max_steps:
+                episodes.successes[episode] = success
+                running[i] = None
 
 
 def _record_frame(videos: dict, episode: int, obs: dict, flip: bool) -> None:
