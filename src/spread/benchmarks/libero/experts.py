@@ -25,10 +25,19 @@ expert's horizontal grasp).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from spread.benchmarks.libero.geometry import (
+    Box,
+    bearing,
+    collision_geoms,
+    geom_corners,
+    gripper_frame,
+    object_box,
+    wrap_half_turn,
+    xy_distance,
+)
 
 OPEN, CLOSE = -1.0, 1.0
 POSITION_GAIN = 10.0
@@ -71,70 +80,6 @@ def make_expert(bddl_file):
     raise UnsupportedTask(f"{bddl_file}: no scripted expert for goal {goal[0]}")
 
 
-# ------------------------------------------------------------------------------------ geometry
-@dataclass
-class Box:
-    """World-frame extent of an object's collision geometry."""
-
-    center: np.ndarray  # (3,)
-    low: np.ndarray  # (3,)
-    high: np.ndarray  # (3,)
-    minor_axis_yaw: float  # yaw of the shorter horizontal principal axis
-    elongation: float  # major / minor horizontal extent
-
-    @property
-    def footprint_radius(self) -> float:
-        """Half the larger horizontal extent."""
-        return float(max(self.high[:2] - self.low[:2]) / 2)
-
-
-_CORNER_SIGNS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
-
-
-def _geom_corners(model, data, geom: int) -> np.ndarray:
-    """World-frame corners (8, 3) of a geom's bounding box."""
-    center, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
-    return data.geom_xpos[geom] + (center + _CORNER_SIGNS * half) @ data.geom_xmat[geom].reshape(3, 3).T
-
-
-def object_box(sim, body_id: int) -> Box:
-    """Corners of every collision geom of the object's subtree, with a 2-D PCA for its yaw."""
-    model, data = sim.model._model, sim.data._data
-    root = model.body_rootid[body_id]
-    corners = []
-    for geom in range(model.ngeom):
-        if model.body_rootid[model.geom_bodyid[geom]] != root:
-            continue
-        if model.geom_contype[geom] == 0 and model.geom_conaffinity[geom] == 0:
-            continue  # visual-only geometry
-        corners.append(_geom_corners(model, data, geom))
-    if not corners:
-        position = data.xpos[body_id].copy()
-        return Box(position, position, position, 0.0, 1.0)
-    points = np.concatenate(corners)
-    low, high = points.min(axis=0), points.max(axis=0)
-    flat = points[:, :2] - points[:, :2].mean(axis=0)
-    eigenvalues, eigenvectors = np.linalg.eigh(flat.T @ flat)
-    minor = eigenvectors[:, 0]
-    elongation = float(np.sqrt(max(eigenvalues[1], 1e-12) / max(eigenvalues[0], 1e-12)))
-    return Box((low + high) / 2, low, high, float(np.arctan2(minor[1], minor[0])), elongation)
-
-
-def _xy_distance(points: np.ndarray, box: Box) -> float:
-    """Smallest horizontal distance from any of ``points`` (n, 2) to the box's footprint."""
-    gap = np.maximum(0.0, np.maximum(box.low[:2] - points, points - box.high[:2]))
-    return float(np.sqrt((gap**2).sum(axis=1)).min())
-
-
-def _bearing(vector: np.ndarray) -> float:
-    return float(np.arctan2(vector[1], vector[0]))
-
-
-def _wrap_half_turn(angle: float) -> float:
-    """Angle difference for a two-finger gripper (symmetric under a half turn): in [-pi/2, pi/2)."""
-    return (angle + np.pi / 2) % np.pi - np.pi / 2
-
-
 class _Arm:
     """Reads the gripper's pose and turns target poses into OSC_POSE actions."""
 
@@ -172,10 +117,10 @@ class _Arm:
         near a limit the wrist stops and the controller drags the hand away from its target.
         """
         data = self.sim.data
-        near = self.finger_yaw + _wrap_half_turn(yaw - self.finger_yaw)
+        near = self.finger_yaw + wrap_half_turn(yaw - self.finger_yaw)
         base = data.body_xpos[self.base][:2]
-        here = _bearing(self.position[:2] - base)
-        swings = [(_bearing(np.asarray(xy) - base) - here + np.pi) % (2 * np.pi) - np.pi for xy in targets_xy]
+        here = bearing(self.position[:2] - base)
+        swings = [(bearing(np.asarray(xy) - base) - here + np.pi) % (2 * np.pi) - np.pi for xy in targets_xy]
         axis_z = data.xaxis[self.wrist][2]  # about -z when the hand points down
         wrist = data.qpos[self.sim.model.jnt_qposadr[self.wrist]]
         low, high = self.wrist_range + [self.WRIST_MARGIN, -self.WRIST_MARGIN]
@@ -212,21 +157,37 @@ class _Arm:
         return np.concatenate([translation, rotation, [gripper]])
 
 
-def gripper_frame(finger_line: np.ndarray, approach: np.ndarray) -> np.ndarray:
-    """The gripper frame whose x axis is the line the fingers close along and z axis points
-    from the wrist to the fingertips (orthogonal unit vectors)."""
-    return np.stack([finger_line, np.cross(approach, finger_line), approach], axis=1)
-
-
 class PickPlaceExpert:
     """Pick ``obj`` and put it in / on ``target`` (an object or a region site)."""
 
-    APPROACH_HEIGHT = 0.10
+    APPROACH_HEIGHT = 0.10  # above the grasp point before descending
     CLOSE_STEPS = 12
     RELEASE_STEPS = 10
     CLEARANCE = 0.03  # object bottom above the target's top when released
     MAX_RETRIES = 2
     LIFT = 0.12  # at least this high above the grasp before carrying: clears drawer and box walls
+    CARRY_MARGIN = 0.08  # object bottom above the target's top while carried
+    RETREAT_RISE = 0.05  # how far up each retreating step aims
+    # when a phase is done (metres, radians) ...
+    ABOVE_GRASP = 0.015  # the hand is over the grasp point
+    YAW_ALIGNED = 0.08  # the fingers are on the grasp line
+    AT_GRASP = 0.008  # the fingertips are at the grasp point
+    AT_CARRY_HEIGHT = 0.02
+    OVER_TARGET = 0.01  # the object's centre is over the target
+    AT_RELEASE_HEIGHT = 0.01
+    LIFTED = 0.03  # the object rose this much: the grasp held
+    # ... or, at the latest, after this many steps in it
+    TIMEOUT = {"approach": 80, "descend": 40, "lift": 60, "carry": 120, "lower": 60}
+    # the grasp
+    ELONGATED = 1.25  # major / minor extent from which the fingers close across the short side
+    RETRY_SHIFT = 0.02  # a retried grasp moves this far along the long side
+    GRASP_BELOW_TOP = 0.04  # fingertips at most this far below the top (and no lower than half-way)
+    RIM_BELOW_TOP = 0.015  # a rim grasp pinches this far below the rim
+    RIM_INSET = 0.012  # from the rim's outer edge inwards
+    RIM_POINTS = 12  # candidate rim points, evenly around
+    HAND_REACH = 0.10  # the hand spans this far outwards from a rim grasp, along the finger line
+    ENOUGH_ROOM = 0.06  # beyond this clearance from obstacles every rim point ranks alike
+    OBSTACLE_BAND = (0.02, 0.12)  # an object reaching this far below / above the grasp is in the way
 
     def __init__(self, obj: str, target: str, relation: str):
         self.obj, self.target, self.relation = obj, target, relation
@@ -270,14 +231,14 @@ class PickPlaceExpert:
         height = box.high[2] - box.low[2]
         if self.is_bowl:
             return self._rim_grasp(box)
-        z = max(box.low[2] + 0.5 * height, box.high[2] - 0.04)
+        z = max(box.low[2] + 0.5 * height, box.high[2] - self.GRASP_BELOW_TOP)
         centre = box.center[:2]
-        if box.elongation > 1.25 and self.retries:
+        if box.elongation > self.ELONGATED and self.retries:
             # a retry grasps off-centre along the long side: the hand may have hit a neighbour
             major = box.minor_axis_yaw + np.pi / 2
             side = 1.0 if self.retries == 1 else -1.0
-            centre = centre + side * 0.02 * np.array([np.cos(major), np.sin(major)])
-        yaw = box.minor_axis_yaw if box.elongation > 1.25 else self.arm.finger_yaw
+            centre = centre + side * self.RETRY_SHIFT * np.array([np.cos(major), np.sin(major)])
+        yaw = box.minor_axis_yaw if box.elongation > self.ELONGATED else self.arm.finger_yaw
         return np.array([centre[0], centre[1], z]), self._finger_yaw(yaw, centre)
 
     def _rim_grasp(self, box: Box) -> tuple[np.ndarray, float]:
@@ -285,21 +246,22 @@ class PickPlaceExpert:
         finger line, so rank rim points by the distance of that segment from every other object
         that rises above the grasp height (drawers, boxes, cabinets); retries take the next one."""
         radius = (box.high[0] - box.low[0] + box.high[1] - box.low[1]) / 4
-        z = box.high[2] - 0.015
+        z = box.high[2] - self.RIM_BELOW_TOP
         if self._rim_candidates is None:
             self._held_centre = box.center[:2]
             scored = []
-            for angle in np.linspace(-np.pi, np.pi, 12, endpoint=False):
+            for angle in np.linspace(-np.pi, np.pi, self.RIM_POINTS, endpoint=False):
                 direction = np.array([np.cos(angle), np.sin(angle)])
-                point = box.center[:2] + (radius - 0.012) * direction
-                hand = point + np.linspace(0.0, 0.10, 6)[:, None] * direction
-                clearance = min((_xy_distance(hand, other) for other in self._obstacles(z)), default=1.0)
-                turn = abs(_wrap_half_turn(angle - self.start_yaw))
-                # most room first (beyond 6 cm all is room); then the side facing the robot (-x)
-                scored.append((-round(min(clearance, 0.06), 2), round(direction[0], 1), turn, angle))
+                point = box.center[:2] + (radius - self.RIM_INSET) * direction
+                hand = point + np.linspace(0.0, self.HAND_REACH, 6)[:, None] * direction
+                clearance = min((xy_distance(hand, other) for other in self._obstacles(z)), default=1.0)
+                turn = abs(wrap_half_turn(angle - self.start_yaw))
+                # most room first (beyond ENOUGH_ROOM all is room); then the side facing the robot (-x)
+                room = min(clearance, self.ENOUGH_ROOM)
+                scored.append((-round(room, 2), round(direction[0], 1), turn, angle))
             self._rim_candidates = [angle for *_, angle in sorted(scored)]
         angle = self._rim_candidates[min(self.retries, len(self._rim_candidates) - 1)]
-        point = box.center[:2] + (radius - 0.012) * np.array([np.cos(angle), np.sin(angle)])
+        point = box.center[:2] + (radius - self.RIM_INSET) * np.array([np.cos(angle), np.sin(angle)])
         return np.array([point[0], point[1], z]), self._finger_yaw(angle, point)
 
     def _finger_yaw(self, line_yaw: float, target_xy: np.ndarray) -> float:
@@ -308,14 +270,14 @@ class PickPlaceExpert:
         if self.arm.rotation[2, 2] > -0.9:
             # not pointing down yet (e.g. after opening a drawer): the wrist prediction needs
             # the hand's axis vertical, so choose later
-            return self.arm.finger_yaw + _wrap_half_turn(line_yaw - self.arm.finger_yaw)
+            return self.arm.finger_yaw + wrap_half_turn(line_yaw - self.arm.finger_yaw)
         if self._yaw_attempt != self.retries:
             place_xy = self._target_point_and_top(self._env)[0][:2]
             self._yaw_attempt, self._attempt_yaw = (
                 self.retries,
                 self.arm.yaw_for(line_yaw, target_xy, place_xy),
             )
-        return self._attempt_yaw + _wrap_half_turn(line_yaw - self._attempt_yaw)
+        return self._attempt_yaw + wrap_half_turn(line_yaw - self._attempt_yaw)
 
     def _obstacles(self, grasp_z: float) -> list[Box]:
         robosuite_env = self._env.robosuite_env
@@ -327,13 +289,17 @@ class PickPlaceExpert:
             # furniture holding the object (a drawer's cabinet) encloses it: its box says nothing
             # about where its walls are, so it is not an obstacle here
             holds = np.all(other.low[:2] <= self._held_centre) and np.all(self._held_centre <= other.high[:2])
-            if not holds and other.high[2] > grasp_z - 0.02 and other.low[2] < grasp_z + 0.12:
+            below, above = self.OBSTACLE_BAND
+            if not holds and other.high[2] > grasp_z - below and other.low[2] < grasp_z + above:
                 boxes.append(other)
         return boxes
 
     # ---------------------------------------------------------------- policy
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
+
+    def _timed_out(self) -> bool:
+        return self.phase_steps > self.TIMEOUT[self.phase]
 
     def act(self, obs, env) -> np.ndarray:
         self.phase_steps += 1
@@ -344,11 +310,12 @@ class PickPlaceExpert:
             grasp, self.yaw = self._grasp(box)
             if self.phase == "approach":
                 above = grasp + [0.0, 0.0, self.APPROACH_HEIGHT]
-                yaw_error = abs(_wrap_half_turn(self.yaw - arm.finger_yaw))
-                if (np.linalg.norm(above - eef) < 0.015 and yaw_error < 0.08) or self.phase_steps > 80:
+                yaw_error = abs(wrap_half_turn(self.yaw - arm.finger_yaw))
+                over = np.linalg.norm(above - eef) < self.ABOVE_GRASP and yaw_error < self.YAW_ALIGNED
+                if over or self._timed_out():
                     self._next("descend")
                 return arm.action(above, self.yaw, OPEN)
-            if np.linalg.norm(grasp - eef) < 0.008 or self.phase_steps > 40:
+            if np.linalg.norm(grasp - eef) < self.AT_GRASP or self._timed_out():
                 self._next("close")
             return arm.action(grasp, self.yaw, OPEN)
         if self.phase == "close":
@@ -359,15 +326,15 @@ class PickPlaceExpert:
             if self.phase_steps >= self.CLOSE_STEPS:
                 target_point, target_top = self._target_point_and_top(env)
                 object_below_eef = eef[2] - box.low[2]
-                self.carry_z = max(eef[2] + self.LIFT, target_top + object_below_eef + 0.08)
+                self.carry_z = max(eef[2] + self.LIFT, target_top + object_below_eef + self.CARRY_MARGIN)
                 self._next("lift")
             return arm.action(self.hold, self.yaw, CLOSE)
         target_point, target_top = self._target_point_and_top(env)
         object_below_eef = eef[2] - box.low[2]
         if self.phase == "lift":
             goal = np.array([eef[0], eef[1], self.carry_z])
-            if abs(self.carry_z - eef[2]) < 0.02 or self.phase_steps > 60:
-                lifted = box.low[2] - self.grasped_low > 0.03
+            if abs(self.carry_z - eef[2]) < self.AT_CARRY_HEIGHT or self._timed_out():
+                lifted = box.low[2] - self.grasped_low > self.LIFTED
                 if not lifted:
                     # the grasp missed (the object stayed down): open and try again from above
                     self.retries += 1
@@ -379,14 +346,14 @@ class PickPlaceExpert:
         if self.phase == "carry":
             shift = target_point[:2] - box.center[:2]
             goal = np.array([eef[0] + shift[0], eef[1] + shift[1], self.carry_z])
-            if np.linalg.norm(shift) < 0.01 or self.phase_steps > 120:
+            if np.linalg.norm(shift) < self.OVER_TARGET or self._timed_out():
                 self._next("lower")
             return arm.action(goal, self.yaw, CLOSE)
         if self.phase == "lower":
             shift = target_point[:2] - box.center[:2]
             release_z = target_top + self.CLEARANCE + object_below_eef
             goal = np.array([eef[0] + shift[0], eef[1] + shift[1], release_z])
-            if abs(release_z - eef[2]) < 0.01 or self.phase_steps > 60:
+            if abs(release_z - eef[2]) < self.AT_RELEASE_HEIGHT or self._timed_out():
                 self._next("release")
             return arm.action(goal, self.yaw, CLOSE)
         if self.phase == "release":
@@ -396,7 +363,7 @@ class PickPlaceExpert:
         if self.phase == "give_up":
             return arm.action(eef, self.yaw, OPEN)
         # retreat: move up and wait for the object to settle
-        return arm.action(eef + [0.0, 0.0, 0.05], self.yaw, OPEN)
+        return arm.action(eef + [0.0, 0.0, self.RETREAT_RISE], self.yaw, OPEN)
 
 
 # ------------------------------------------------------------------------------------ articulated
@@ -406,20 +373,17 @@ def _articulation_sign(obj, on_key: str, off_key: str) -> float:
     return 1.0 if np.mean(ranges[on_key]) > np.mean(ranges[off_key]) else -1.0
 
 
-def _collision_geoms(model, body_id: int) -> list[int]:
-    return [
-        g
-        for g in range(model.ngeom)
-        if model.geom_bodyid[g] == body_id and (model.geom_contype[g] or model.geom_conaffinity[g])
-    ]
-
-
 class _JointExpert:
     """Shared parts of the experts that move one joint of a fixture (a drawer, a knob)."""
 
     CLOSE_STEPS = 12
     STALL_STEPS = 15  # this long without the joint moving: the grasp slipped, grasp again
+    MOVED = 0.01  # joint travel (m or rad) that counts as moving
     MAX_RETRIES = 2
+    TIMEOUT: dict[str, int] = {}  # steps in a phase before moving on anyway
+
+    def _timed_out(self) -> bool:
+        return self.phase_steps > self.TIMEOUT[self.phase]
 
     def _bind(self, env, joint: str) -> None:
         model = env.sim.model._model
@@ -428,7 +392,7 @@ class _JointExpert:
         self.joint = model.joint(joint).id
         self.qpos_address = model.jnt_qposadr[self.joint]
         self.body = model.jnt_bodyid[self.joint]
-        self.geoms = _collision_geoms(model, self.body)
+        self.geoms = collision_geoms(model, self.body)
         self._model = model
         self.home = self.arm.position.copy()
         self.phase, self.phase_steps, self.retries = "approach", 0, 0
@@ -444,7 +408,7 @@ class _JointExpert:
 
     def _stalled(self) -> bool:
         """True (and the next grasp is queued) when the joint has not moved since the grasp."""
-        if self.phase_steps < self.STALL_STEPS or abs(self.joint_value - self.move_start) > 0.01:
+        if self.phase_steps < self.STALL_STEPS or abs(self.joint_value - self.move_start) > self.MOVED:
             return False
         self.retries += 1
         self._next("approach" if self.retries <= self.MAX_RETRIES else "give_up")
@@ -461,6 +425,11 @@ class OpenDrawerExpert(_JointExpert):
 
     STANDOFF = 0.08  # in front of the handle before moving in
     RELEASE_STEPS = 8
+    PULL_STEP = 0.05  # each pulling step aims this far out along the slide
+    BACK_OFF = (0.15, 0.10)  # after letting go: out along the slide, then up
+    IN_FRONT, AT_HANDLE, BACKED_OFF, HOME = 0.01, 0.006, 0.02, 0.03  # a phase's target reached
+    POINTING_DOWN = -0.95  # the gripper's z axis has this vertical component or less
+    TIMEOUT = {"approach": 120, "reach": 40, "let_go": RELEASE_STEPS + 60, "retract": 80, "point_down": 60}
 
     def __init__(self, region: str, only_if_closed: bool = False):
         """``only_if_closed``: a first step before placing something in ``region``, done at once
@@ -500,11 +469,11 @@ class OpenDrawerExpert(_JointExpert):
             )
         if self.phase == "approach":
             target = handle + self.STANDOFF * self.outwards
-            if np.linalg.norm(target - arm.position) < 0.01 or self.phase_steps > 120:
+            if np.linalg.norm(target - arm.position) < self.IN_FRONT or self._timed_out():
                 self._next("reach")
             return arm.pose_action(target, self.frame, OPEN)
         if self.phase == "reach":
-            if np.linalg.norm(handle - arm.position) < 0.006 or self.phase_steps > 40:
+            if np.linalg.norm(handle - arm.position) < self.AT_HANDLE or self._timed_out():
                 self._next("close")
             return arm.pose_action(handle, self.frame, OPEN)
         if self.phase == "close":
@@ -515,12 +484,13 @@ class OpenDrawerExpert(_JointExpert):
             self._next("let_go")
             self.let_go_at = arm.position.copy()
         if self.phase == "move" and not self._stalled():
-            return arm.pose_action(arm.position + 0.05 * self.outwards, self.frame, CLOSE)
+            return arm.pose_action(arm.position + self.PULL_STEP * self.outwards, self.frame, CLOSE)
         if self.phase == "let_go":
             # open, then back off out and up, clear of the drawer, for whatever comes next
             if self.phase_steps > self.RELEASE_STEPS:
-                target = self.let_go_at + 0.15 * self.outwards + [0.0, 0.0, 0.10]
-                if np.linalg.norm(target - arm.position) < 0.02 or self.phase_steps > self.RELEASE_STEPS + 60:
+                out, up = self.BACK_OFF
+                target = self.let_go_at + out * self.outwards + [0.0, 0.0, up]
+                if np.linalg.norm(target - arm.position) < self.BACKED_OFF or self._timed_out():
                     self._next("retract")
                 return arm.pose_action(target, self.frame, OPEN)
             return arm.pose_action(self.let_go_at, self.frame, OPEN)
@@ -528,14 +498,14 @@ class OpenDrawerExpert(_JointExpert):
             # back where the arm started, still level, then point down there: turning the hand
             # near the drawer sweeps the fingers into its front and pushes it shut, and out by
             # the drawer the arm is stretched to its joint limits
-            if np.linalg.norm(self.home - arm.position) < 0.03 or self.phase_steps > 80:
+            if np.linalg.norm(self.home - arm.position) < self.HOME or self._timed_out():
                 self._next("point_down")
             return arm.pose_action(self.home, self.frame, OPEN)
         if self.phase == "point_down":
             down = gripper_frame(
                 np.array([-self.outwards[1], self.outwards[0], 0.0]), np.array([0.0, 0.0, -1.0])
             )
-            if arm.rotation[2, 2] < -0.95 or self.phase_steps > 60:
+            if arm.rotation[2, 2] < self.POINTING_DOWN or self._timed_out():
                 self._next("done")
             return arm.pose_action(self.home, down, OPEN)
         return arm.pose_action(arm.position, self.frame, OPEN)  # give up, done, or let go to grasp again
@@ -549,7 +519,13 @@ class TurnOnExpert(_JointExpert):
     fingers across the bar, and turn the wrist about the hinge by ``TURN`` radians."""
 
     TURN = 1.0  # LIBERO's stove counts as on from 0.5 rad
+    TURN_RATE = 0.04  # rad per step
     GRASP_DEPTH = 0.012  # fingertips this far below the top of the bar
+    BAR_RISE = 0.03  # the bar's geoms rise this far above the hinge's anchor (the dial's do not)
+    APPROACH_HEIGHT = 0.08
+    RETREAT_RISE = 0.03
+    ABOVE_GRASP, YAW_ALIGNED, AT_GRASP = 0.01, 0.05, 0.006  # a phase's target reached
+    TIMEOUT = {"approach": 80, "descend": 40}
 
     def __init__(self, obj: str):
         self.obj = obj
@@ -574,26 +550,26 @@ class TurnOnExpert(_JointExpert):
         self.turn = sign * np.sign(axis[2]) * self.TURN
         # the bar: the knob's geoms that rise clear of its dial; its long axis from a 2-D PCA
         anchor = data.xanchor[self.joint].copy()
-        corners = [_geom_corners(self._model, data, g) for g in self.geoms]
-        tall = [c for c in corners if c[:, 2].max() > anchor[2] + 0.03] or corners
+        corners = [geom_corners(self._model, data, g) for g in self.geoms]
+        tall = [c for c in corners if c[:, 2].max() > anchor[2] + self.BAR_RISE] or corners
         points = np.concatenate(tall)
         flat = points[:, :2] - points[:, :2].mean(axis=0)
         major = np.linalg.eigh(flat.T @ flat)[1][:, 1]
         across = np.arctan2(major[1], major[0]) + np.pi / 2
-        self.start_yaw = self.arm.finger_yaw + _wrap_half_turn(across - self.arm.finger_yaw)
+        self.start_yaw = self.arm.finger_yaw + wrap_half_turn(across - self.arm.finger_yaw)
         self.grasp = np.array([anchor[0], anchor[1], points[:, 2].max() - self.GRASP_DEPTH])
 
     def act(self, obs, env) -> np.ndarray:
         self.phase_steps += 1
         arm = self.arm
         if self.phase == "approach":
-            above = self.grasp + [0.0, 0.0, 0.08]
-            aligned = abs(_wrap_half_turn(self.start_yaw - arm.finger_yaw)) < 0.05
-            if (np.linalg.norm(above - arm.position) < 0.01 and aligned) or self.phase_steps > 80:
+            above = self.grasp + [0.0, 0.0, self.APPROACH_HEIGHT]
+            aligned = abs(wrap_half_turn(self.start_yaw - arm.finger_yaw)) < self.YAW_ALIGNED
+            if (np.linalg.norm(above - arm.position) < self.ABOVE_GRASP and aligned) or self._timed_out():
                 self._next("descend")
             return arm.action(above, self.start_yaw, OPEN)
         if self.phase == "descend":
-            if np.linalg.norm(self.grasp - arm.position) < 0.006 or self.phase_steps > 40:
+            if np.linalg.norm(self.grasp - arm.position) < self.AT_GRASP or self._timed_out():
                 self._next("close")
             return arm.action(self.grasp, self.start_yaw, OPEN)
         if self.phase == "close":
@@ -601,9 +577,9 @@ class TurnOnExpert(_JointExpert):
                 self._next("move")
             return arm.action(self.grasp, self.start_yaw, CLOSE)
         if self.phase == "move" and not self._stalled():
-            turned = np.sign(self.turn) * min(abs(self.turn), 0.04 * self.phase_steps)
+            turned = np.sign(self.turn) * min(abs(self.turn), self.TURN_RATE * self.phase_steps)
             return arm.action(self.grasp, self.start_yaw + turned, CLOSE)
-        return arm.action(arm.position + [0.0, 0.0, 0.03], arm.finger_yaw, OPEN)
+        return arm.action(arm.position + [0.0, 0.0, self.RETREAT_RISE], arm.finger_yaw, OPEN)
 
 
 class ChainedExpert:
@@ -644,6 +620,14 @@ class PushExpert:
     HEIGHT = 0.012  # fingertips above the object's bottom
     MAX_SETUPS = 6
     DONE_DISTANCE = 0.01
+    APPROACH_HEIGHT = 0.08  # above the push height while moving behind the object
+    PUSH_STEP, OVERSHOOT, STEER = 0.04, 0.005, 0.5  # each push step: length, past the goal, correction
+    OFF_LINE = 0.025  # the hand left the line through the object's centre: set up again
+    LOST_CONTACT = 0.06  # the hand is this far beyond the object's edge: set up again
+    LIFT_HEIGHT, LIFTED = 0.08, 0.06  # a new set-up lifts towards LIFT_HEIGHT, until LIFTED above
+    RETREAT_RISE = 0.05
+    ABOVE_START, AT_START = 0.01, 0.008  # a phase's target reached
+    TIMEOUT = {"approach": 80, "descend": 40, "lift": 30}
 
     def __init__(self, obj: str, target: str):
         self.obj, self.target = obj, target
@@ -666,6 +650,9 @@ class PushExpert:
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
 
+    def _timed_out(self) -> bool:
+        return self.phase_steps > self.TIMEOUT[self.phase]
+
     def act(self, obs, env) -> np.ndarray:
         self.phase_steps += 1
         arm, eef = self.arm, self.arm.position
@@ -675,34 +662,34 @@ class PushExpert:
         if self.phase == "approach" and self.phase_steps == 1:
             # the hand's long side (the finger line) across the push: a broad pusher that does
             # not reach back into whatever stands behind the object
-            across = _bearing(direction) + np.pi / 2
+            across = bearing(direction) + np.pi / 2
             self.yaw = arm.yaw_for(across, behind, box.center[:2] + distance * direction)
         if distance < self.DONE_DISTANCE and self.phase == "push":
             self._next("retreat")
         if self.phase == "approach":
-            target = np.array([behind[0], behind[1], z + 0.08])
-            if np.linalg.norm(target - eef) < 0.01 or self.phase_steps > 80:
+            target = np.array([behind[0], behind[1], z + self.APPROACH_HEIGHT])
+            if np.linalg.norm(target - eef) < self.ABOVE_START or self._timed_out():
                 self._next("descend")
             return arm.action(target, self.yaw, CLOSE)
         if self.phase == "descend":
             target = np.array([behind[0], behind[1], z])
-            if np.linalg.norm(target - eef) < 0.008 or self.phase_steps > 40:
+            if np.linalg.norm(target - eef) < self.AT_START or self._timed_out():
                 self._next("push")
             return arm.action(target, self.yaw, CLOSE)
         if self.phase == "push":
             offset = eef[:2] - box.center[:2]
             lateral = offset - (offset @ direction) * direction  # off the line through the centre
-            if np.linalg.norm(lateral) > 0.025 or np.linalg.norm(offset) > radius + 0.06:
+            if np.linalg.norm(lateral) > self.OFF_LINE or np.linalg.norm(offset) > radius + self.LOST_CONTACT:
                 self.retries += 1
                 self._next("lift" if self.retries <= self.MAX_SETUPS else "retreat")
                 return arm.action(eef, self.yaw, CLOSE)
-            step = min(0.04, distance + 0.005) * direction - 0.5 * lateral
+            step = min(self.PUSH_STEP, distance + self.OVERSHOOT) * direction - self.STEER * lateral
             return arm.action(np.array([eef[0] + step[0], eef[1] + step[1], z]), self.yaw, CLOSE)
         if self.phase == "lift":
-            if eef[2] > z + 0.06 or self.phase_steps > 30:
+            if eef[2] > z + self.LIFTED or self._timed_out():
                 self._next("approach")
-            return arm.action(eef + [0.0, 0.0, 0.08], self.yaw, CLOSE)
-        return arm.action(eef + [0.0, 0.0, 0.05], self.yaw, CLOSE)  # retreat
+            return arm.action(eef + [0.0, 0.0, self.LIFT_HEIGHT], self.yaw, CLOSE)
+        return arm.action(eef + [0.0, 0.0, self.RETREAT_RISE], self.yaw, CLOSE)  # retreat
 
 
 class SetAsideExpert(PickPlaceExpert):
