@@ -18,6 +18,7 @@ from spread.data.dataset import SequenceDataset, to_policy_batch
 from spread.losses import feature_l2_distillation, latents_to_matrix, subspace_distillation
 from spread.models import ResNetTPolicy
 from spread.training.config import AlgoConfig, ConfigError, apply_overrides, make_preset, resolve_config
+from spread.training.step import train_step
 from spread.training.trainer import build_policy_config
 
 torch.set_num_threads(1)
@@ -57,19 +58,11 @@ def batches_of(ctx, n=2, size=4):
 
 
 def train_steps(policy, method, ctx, optimizer, n_steps=2):
-    """The trainer's step, without augmentation, on fixed windows."""
+    """The trainer's step (spread.training.step), without augmentation, on fixed windows."""
     dataset = ctx.task_datasets[ctx.stage][0]
     for i in range(n_steps):
         raw = method.extend_batch(dataset.gather(torch.arange(i * 3, i * 3 + 3)), ctx)
-        batch = to_policy_batch(raw, "cpu")
-        output = policy(batch)
-        terms = {"bc": -output.dist.log_prob(batch["actions"]).mean()}
-        terms.update(method.loss_terms(batch, output, ctx))
-        optimizer.zero_grad()
-        sum(terms.values()).backward()
-        method.after_backward(ctx)
-        optimizer.step()
-        method.after_step(ctx)
+        terms, _ = train_step(policy, method, ctx, to_policy_batch(raw, "cpu"), optimizer)
         ctx.step += 1
     return terms
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import math
 import os
 import platform
 import random
@@ -38,7 +37,6 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
-from spread.losses import trusted_inputs
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
@@ -66,6 +64,7 @@ from spread.training.seeding import (
     selection_eval_seed,
     set_rng_state,
 )
+from spread.training.step import train_step
 
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
 
@@ -432,36 +431,25 @@ class Trainer:
         epoch: int,
         first_of_stage: bool = False,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """One optimizer step on a policy-ready batch: the loss terms (detached) and their total.
+        """One optimizer step on a policy-ready batch (spread/training/step.py): the loss terms
+        (detached) and their total.
 
         Nothing here reads a value back from the device unless ``check`` (or the audit) asks:
         the guard records a non-finite term or gradient norm, and with ``check`` raises before
         the optimizer step; otherwise the caller reads it at its next sync point.
         """
-        cfg, ctx = self.cfg, self.ctx
-        with autocast_context(cfg, self.device), trusted_inputs():
-            output = self.forward(batch)
-            terms = {"bc": -output.dist.log_prob(batch["actions"]).mean()}
-            terms.update(self.method.loss_terms(batch, output, ctx))
-        total = sum(terms.values())
-        if self.audit.due(ctx.step, first_of_stage):
-            self.audit.measure(terms, first_of_stage)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        # clip the whole gradient, then let parts edit it (LIBERO's PackNet clips, then masks);
-        # with no clipping the norm is still taken, for the guard
-        clip = cfg.train.grad_clip or math.inf
-        total_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), clip)
-        if self.audit.enabled:
-            self.audit.clipping(total_norm, clip)
-        guard.watch(ctx.step, terms, total_norm)
-        if check:
-            guard.raise_if_bad(lambda step: self._where(epoch, step))
-        self.method.after_backward(ctx)
-        optimizer.step()
-        schedule.after_optimizer_step()
-        self.method.after_step(ctx)
-        return {name: value.detach() for name, value in terms.items()}, total.detach()
+
+        def guard_step(terms: dict, grad_norm: torch.Tensor) -> None:
+            guard.watch(self.ctx.step, terms, grad_norm)
+            if check:
+                guard.raise_if_bad(lambda step: self._where(epoch, step))
+
+        return train_step(
+            self.forward, self.method, self.ctx, batch, optimizer,
+            schedule=schedule, grad_clip=self.cfg.train.grad_clip,
+            autocast=autocast_context(self.cfg, self.device), audit=self.audit,
+            first_of_stage=first_of_stage, before_update=guard_step,
+        )  # fmt: skip
 
     def sync_every(self) -> int:
         """How often the loop reads back from the device (``device.sync_every``, 0 = by device)."""
