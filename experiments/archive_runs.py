@@ -3,7 +3,8 @@
     python experiments/archive_runs.py runs/validation docs/results/validation
 
 For every complete run under RUNS it copies ``results.json`` (which holds the run's whole
-configuration, success matrix, curves and metrics) and ``sweep_request.json`` to the same place
+configuration, success matrix, curves and metrics), ``sweep_request.json`` and the evaluations
+``spread eval RUN --out RUN/eval/<name>`` wrote (as ``eval_<name>.json``) to the same place
 under DEST, without checkpoints or policies: ``spread report DEST`` then rebuilds every table and
 figure but the videos, and a copy of DEST put back under a runs folder lets ``spread sweep`` skip
 those runs. Paths under RUNS (the demo cache, say) are written relative to RUNS, so the archive
@@ -64,6 +65,8 @@ def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
         request_path = run_dir / REQUEST_FILE
         if request_path.exists():
             files[REQUEST_FILE] = relative_paths(read_json(request_path), runs, request_path)
+        for path in sorted(run_dir.glob("eval/*/eval.json")):  # `spread eval RUN --out RUN/eval/X`
+            files[f"eval_{path.parent.name}.json"] = relative_paths(read_json(path), runs, path)
         target.mkdir(parents=True, exist_ok=True)
         for name, content in files.items():  # everything checked before anything is written
             (target / name).write_text(json.dumps(content, indent=1) + "\n")

@@ -119,7 +119,8 @@ def test_paper_preset_per_suite_weights_and_libero_defaults():
     assert cfg.algo.n_memories == 1000 and cfg.algo.replay_batch_size == 32
     smoke = make_preset("smoke", "tabletop_object", "er")
     assert smoke.protocol.n_tasks == 2 and smoke.train.n_epochs == 1
-    with pytest.raises(ConfigError, match="unknown preset 'fast'; choose from paper, quick, long, libero-cpu, smoke"):
+    names = "paper, quick, long, libero-cpu, smoke"
+    with pytest.raises(ConfigError, match=f"unknown preset 'fast'; choose from {names}"):
         make_preset("fast", "tabletop_object", "er")
 
 

@@ -342,6 +342,9 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     (run_dir / "results.json").write_text(json.dumps(results))
     spec = RunSpec("tabletop_object", "er", 0, "smoke")
     (run_dir / "sweep_request.json").write_text(json.dumps(spec.request()))
+    (run_dir / "eval" / "heldout").mkdir(parents=True)  # what `spread eval RUN --out RUN/eval/heldout` wrote
+    evaluation = {"policy": str(run_dir.resolve() / "policies" / "stage_1"), "success_rate": 0.5}
+    (run_dir / "eval" / "heldout" / "eval.json").write_text(json.dumps(evaluation))
     running = runs / "tabletop_object" / "spread" / "default" / "seed0"
     running.mkdir(parents=True)
     (running / "results.json").write_text(json.dumps({**results, "status": "running"}))
@@ -350,7 +353,10 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     archived, left_out = load_script("archive_runs").archive(runs, dest)
     assert archived == [run_dir.resolve()] and left_out == [running.resolve()]
     copied = dest / "tabletop_object" / "er" / "default" / "seed0"
-    assert sorted(p.name for p in copied.iterdir()) == ["results.json", "sweep_request.json"]
+    names = ["eval_heldout.json", "results.json", "sweep_request.json"]
+    assert sorted(p.name for p in copied.iterdir()) == names
+    kept_eval = json.loads((copied / "eval_heldout.json").read_text())
+    assert kept_eval == {"policy": "tabletop_object/er/default/seed0/policies/stage_1", "success_rate": 0.5}
     kept = json.loads((copied / "results.json").read_text())
     assert kept["config"]["data"]["demo_dir"] == "demos/tabletop_object_32px_v3"
     del kept["config"], results["config"]
