@@ -149,7 +149,7 @@ def test_tabletop_cli_records_expert_demos(tmp_path):
     from spread.benchmarks import get_benchmark
     from spread.cli import main
 
-    argv = ["demos", "--benchmark", "tabletop_object", "--out", str(tmp_path), "--num-demos", "1"]
+    argv = ["record", "--benchmark", "tabletop_object", "--out", str(tmp_path), "--num-demos", "1"]
     assert main([*argv, "--tasks", "1", "--workers", "0", "--image-size", "32", "--no-progress"]) == 0
     bench = get_benchmark("tabletop_object")
     demos = read_task_demos(tmp_path / f"{bench.task(1).name}_demo.hdf5")

@@ -478,7 +478,7 @@ def test_a_failure_inside_a_recording_worker_is_one_line(tmp_path, capsys):
 
     out = tmp_path / "demos"
     lock_path(out / demo_file_name(get_benchmark(BENCH).task(0).name)).mkdir(parents=True)  # cannot be opened
-    argv = ["demos", "--benchmark", BENCH, "--out", str(out), "--num-demos", "1", "--image-size", "32"]
+    argv = ["record", "--benchmark", BENCH, "--out", str(out), "--num-demos", "1", "--image-size", "32"]
     assert main([*argv, "--tasks", "0", "--workers", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(
