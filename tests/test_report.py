@@ -240,6 +240,25 @@ def test_without_known_default_every_variant_is_labelled(tmp_path: Path) -> None
     assert sorted(v.label for v in group.main_variants()) == ["ER (epochs=5)", "ER (epochs=9)"]
 
 
+def test_a_setting_is_one_row_on_every_suite_when_no_default_is_known(tmp_path: Path) -> None:
+    """Run alone on one suite (nothing to tell it from there) and beside another setting on a
+    second suite, one setting of a method is one row of Table I, labelled alike on both."""
+    root = tmp_path / "runs"
+    other = copy.deepcopy(BASE_CONFIG)
+    other["train"]["epochs"] = 9
+    settings = {"tabletop_object": [BASE_CONFIG], "tabletop_spatial": [BASE_CONFIG, other]}
+    for benchmark, configs in settings.items():
+        for tag, config in zip("ab", configs):
+            write_run(root, synthetic_results("er", 0, benchmark, config=config), tag=tag)
+    (group,) = group_runs(load_runs([root]).runs, default_config=lambda run: None)
+    labels = sorted((v.benchmark, v.label) for v in group.main_variants())
+    assert labels == [
+        ("tabletop_object", "ER (epochs=5)"),
+        ("tabletop_spatial", "ER (epochs=5)"),
+        ("tabletop_spatial", "ER (epochs=9)"),
+    ]
+
+
 def test_per_step_quantities_match_float64_reference() -> None:
     results = synthetic_results("sequential", 0)
     run = parse_results(results, "x/results.json")

@@ -289,6 +289,7 @@ def group_runs(
     groups = []
     for key in sorted(by_group, key=lambda k: (k.protocol.name, k.protocol.n_pretrain, k.model_selection)):
         variants: list[Variant] = []
+        by_algo: dict[str, list[Variant]] = {}
         for (benchmark, algo), by_signature in sorted(by_group[key].items()):
             reference = _reference_config(list(by_signature.values()), default_config)
             for members in by_signature.values():
@@ -298,9 +299,25 @@ def group_runs(
                 else:
                     others = [m[0].config for m in by_signature.values() if m is not members]
                     diff, is_default = _union_diff(members[0].config, others), True
-                variants.append(_make_variant(benchmark, algo, diff, members, is_default))
+                variant = _make_variant(benchmark, algo, diff, members, is_default)
+                variants.append(variant)
+                by_algo.setdefault(algo, []).append(variant)
+        for method_variants in by_algo.values():
+            _same_labels_across_benchmarks(method_variants)
         groups.append(ReportGroup(key=key, variants=variants))
     return groups
+
+
+def _same_labels_across_benchmarks(variants: list[Variant]) -> None:
+    """Where a method's variants were told apart without its default, label every one of them, on
+    every benchmark, by the same keys: a setting run on one suite alone (labelled by nothing
+    there) and on another beside other settings (labelled by its keys) is one row, not two."""
+    if any(not v.is_default for v in variants) or all(not v.diff for v in variants):
+        return  # compared with a default (the trainer's, a `default` folder) or nothing to tell apart
+    keys = sorted({k for v in variants for k in v.diff})
+    for variant in variants:
+        config = comparable_config((variant.runs + variant.incomplete)[0].config)
+        variant.diff = {k: config.get(k) for k in keys}
 
 
 def _reference_config(
