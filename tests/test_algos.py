@@ -362,7 +362,7 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
         "settings",
     }
     assert set(method_names()) == files
-    assert set(config.ALGO_NAMES) == files
+    assert set(config.algo_names()) == files
     with pytest.raises(config.ConfigError, match="algo.name"):
         config.validate(config.make_preset("smoke", "tabletop_object", "no_such_method"))
 

@@ -211,12 +211,12 @@ def _check_names(benchmarks: list[str], algos: list[str], preset: str) -> None:
         if name not in BENCHMARK_NAMES:
             raise SweepError(f"unknown benchmark {name!r}; choose from {', '.join(BENCHMARK_NAMES)}")
     try:
-        from spread.training.config import ALGO_NAMES, PRESET_NAMES
+        from spread.training.config import PRESET_NAMES, algo_names
     except ImportError:  # the trainer is what runs the grid; without it only the names above are checked
         return
     for name in algos:
-        if name not in ALGO_NAMES:
-            raise SweepError(f"unknown method {name!r}; choose from {', '.join(ALGO_NAMES)}")
+        if name not in algo_names():
+            raise SweepError(f"unknown method {name!r}; choose from {', '.join(algo_names())}")
     if preset not in PRESET_NAMES:
         raise SweepError(f"unknown preset {preset!r}; choose from {', '.join(PRESET_NAMES)}")
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import textwrap
 
-from spread.training.config import ALGO_NAMES, PRESET_NAMES, AlgoConfig
+from spread.training.config import PRESET_NAMES, AlgoConfig, algo_names
 
 
 def algo_keys_help(width: int = 100, indent: int = 35) -> str:
@@ -23,13 +23,13 @@ def algo_keys_help(width: int = 100, indent: int = 35) -> str:
 
     defaults = AlgoConfig()
     readers = {
-        group: [name for name in ALGO_NAMES if group in method_settings(name)] for group in SETTINGS_GROUPS
+        group: [name for name in algo_names() if group in method_settings(name)] for group in SETTINGS_GROUPS
     }
     lines = [
         "algo.* keys (key=value) with their defaults (a preset changes some; docs/training.md),",
         "by the methods that read them (a method ignores the others):",
     ]
-    plain = [name for name in ALGO_NAMES if not method_settings(name)]
+    plain = [name for name in algo_names() if not method_settings(name)]
     if plain:
         lines.append(f"  {', '.join(plain)}: none")
     for group, names in readers.items():
@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = algo_keys_help()
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--benchmark", required=True, help="e.g. tabletop_object, libero_object")
-    parser.add_argument("--algo", required=True, choices=ALGO_NAMES)
+    parser.add_argument("--algo", required=True, choices=algo_names())
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, help="run folder (resumed if it holds this run)")
     parser.add_argument("--preset", default="quick", choices=PRESET_NAMES)

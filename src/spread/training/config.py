@@ -23,44 +23,20 @@ import json
 import re
 import types
 import typing
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from spread.algos import settings as algo_settings
 
 
-class _MethodNames(Sequence[str]):
-    """The registered methods' names, read from the registry (every module of spread.algos) on
-    first use, because the registry imports torch; adding a method is one file."""
+def algo_names() -> tuple[str, ...]:
+    """The registered methods' names (every module of spread.algos), read when asked for, because
+    the registry imports torch and this module must not; adding a method is one file."""
+    from spread.algos.base import method_names
 
-    def _names(self) -> tuple[str, ...]:
-        from spread.algos.base import method_names
-
-        return method_names()
-
-    def __getitem__(self, index):  # type: ignore[override]
-        return self._names()[index]
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names())
-
-    def __contains__(self, name: object) -> bool:
-        return name in self._names()
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, Sequence) and tuple(self) == tuple(other)
-
-    __hash__ = None  # type: ignore[assignment]
-
-    def __repr__(self) -> str:
-        return repr(self._names())
+    return method_names()
 
 
-ALGO_NAMES: Sequence[str] = _MethodNames()
 PROTOCOL_NAMES = ("sequential", "pretrain-then-sequential")
 
 
@@ -494,7 +470,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
 
     _check_choice("benchmark", cfg.benchmark, BENCHMARK_NAMES)
     _check_choice("preset", cfg.preset, PRESET_NAMES)
-    _check_choice("algo.name", cfg.algo.name, ALGO_NAMES)
+    _check_choice("algo.name", cfg.algo.name, algo_names())
     _check_declared("algo", cfg.algo)  # every group's, whether or not this method reads it
     from spread.algos.base import method_settings
 
