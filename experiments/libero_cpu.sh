@@ -26,9 +26,10 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 mkdir -p "$OUT" "$ARCHIVE"
 [ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"   # a fresh machine: skip what is archived
 
-# Sequential first: it trains the first stage that SPREAD then loads (spread/training/first_stage.py)
+# one run at a time with the whole machine, Sequential first: it trains the first stage that SPREAD
+# then loads (spread/training/first_stage.py)
 spread sweep --benchmarks "$BENCH" --algos "${METHODS[@]}" --seeds 0 --preset "$PRESET" --out "$OUT" \
-  --no-report
+  --backend sequential --no-report
 python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null
 
 for run in "$OUT/$BENCH"/*/*/seed0; do

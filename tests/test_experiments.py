@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -388,3 +389,36 @@ def test_archive_runs_names_a_corrupt_file(grid, tmp_path):
     result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 1 and "results.json: not JSON" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.slow
+def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
+    """experiments/libero_cpu.sh end to end on the embedded benchmark's smoke preset (its LIBERO
+    run is hours): both runs, each final policy on held-out and official init states, an archive
+    without this machine's paths; the same command again does nothing new."""
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+        "BENCH": "tabletop_object",
+        "PRESET": "smoke",
+        "EPISODES": "3",
+    }
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    command = ["bash", str(EXPERIMENTS / "libero_cpu.sh"), str(runs), str(archive)]
+    first = subprocess.run(command, capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr[-2000:]
+    for algo in ("sequential", "spread"):
+        kept = archive / "tabletop_object" / algo / "default" / "seed0"
+        assert sorted(p.name for p in kept.iterdir()) == [
+            "eval_heldout.json", "eval_official.json", "results.json", "sweep_request.json",
+        ]  # fmt: skip
+        heldout = json.loads((kept / "eval_heldout.json").read_text())
+        official = json.loads((kept / "eval_official.json").read_text())
+        assert (heldout["init_states"], official["init_states"]) == ("heldout", "official")
+        assert str(tmp_path) not in (kept / "eval_heldout.json").read_text()
+    spread_run = archive / "tabletop_object" / "spread" / "default" / "seed0"
+    # Sequential trained the first stage, SPREAD loaded it
+    assert json.loads((spread_run / "results.json").read_text())["first_stage_shared"] is True
+    again = subprocess.run(command, capture_output=True, text=True, env=env)
+    assert again.returncode == 0 and "2 skipped (already complete)" in again.stdout + again.stderr
+    assert "init states): success" not in again.stdout  # every evaluation archived: none runs again
