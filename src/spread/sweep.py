@@ -214,9 +214,10 @@ def _check_names(benchmarks: list[str], algos: list[str], preset: str) -> None:
         from spread.training.config import PRESET_NAMES, algo_names
     except ImportError:  # the trainer is what runs the grid; without it only the names above are checked
         return
+    known = algo_names()
     for name in algos:
-        if name not in algo_names():
-            raise SweepError(f"unknown method {name!r}; choose from {', '.join(algo_names())}")
+        if name not in known:
+            raise SweepError(f"unknown method {name!r}; choose from {', '.join(known)}")
     if preset not in PRESET_NAMES:
         raise SweepError(f"unknown preset {preset!r}; choose from {', '.join(PRESET_NAMES)}")
 

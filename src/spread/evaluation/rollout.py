@@ -471,7 +471,9 @@ class _Episodes:
         }
 
     def record_frame(self, episode: int, obs: dict) -> None:
-        _record_frame(self.videos, episode, obs, self.flip)
+        if episode in self.videos and "agentview_rgb" in obs:
+            frame = np.asarray(obs["agentview_rgb"])
+            self.videos[episode].append(frame[::-1].copy() if self.flip else frame)
 
 
 def _run_lockstep(policy_fn, slots, episodes: _Episodes, settle_steps, max_steps, seed, where) -> int:
@@ -521,12 +523,6 @@ def _run_lockstep(policy_fn, slots, episodes: _Episodes, settle_steps, max_steps
             if success or done or episodes.lengths[episode] >= max_steps:
                 episodes.successes[episode] = success
                 running[i] = None
-
-
-def _record_frame(videos: dict, episode: int, obs: dict, flip: bool) -> None:
-    if episode in videos and "agentview_rgb" in obs:
-        frame = np.asarray(obs["agentview_rgb"])
-        videos[episode].append(frame[::-1].copy() if flip else frame)
 
 
 def _run_on(slots, episodes, where: Callable[[int | None], str], what: str, start: Callable) -> list:

@@ -509,6 +509,12 @@ class Trainer:
         if best.state is not None:
             self.policy.load_state_dict(best.state)
 
+    def _record_losses(self, stage: int, epoch: int, means: dict[str, float]) -> None:
+        losses = self.results["losses"].setdefault(str(stage), {})
+        for name, value in means.items():
+            losses.setdefault(name, []).append(value)
+            self.logger.scalar(f"loss/{name}", value, epoch, stage)
+
     def _record_audit(self, stage: int, epoch: int, phase: int = 0) -> None:
         summary = self.audit.epoch_summary()
         if summary is None:
@@ -612,7 +618,6 @@ class Trainer:
         stopped run resumes inside it; a part's post-task phase (1) only selects.
         """
         cfg, main = self.cfg, phase == 0
-        losses = self.results["losses"].setdefault(str(stage), {})
         epochs = range(first_epoch, n_epochs + 1)
         if main:
             epochs = self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}")
@@ -624,9 +629,8 @@ class Trainer:
                 self._checkpoint(progress, optimizer, schedule, best.state)
                 self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
             partial = None
-            for name, value in means.items() if main else ():
-                losses.setdefault(name, []).append(value)
-                self.logger.scalar(f"loss/{name}", value, epoch, stage)
+            if main:
+                self._record_losses(stage, epoch, means)
             self._record_audit(stage, epoch, phase=phase)
             if is_eval_epoch(epoch, n_epochs, cfg.eval.every):
                 score = self._selection_eval(stage, epoch, record=main, phase=phase)
