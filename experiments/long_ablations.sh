@@ -22,24 +22,14 @@ NO_FEATURES="$REPLAY algo.lambda_image=0 algo.lambda_text=0 algo.lambda_extra=0"
 mkdir -p "$OUT" "$ARCHIVE"
 [ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"
 
-archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null || true; }
+# shellcheck source=experiments/sweep_workers.sh
+source "$HERE/sweep_workers.sh"
 # run NAME SEED ALGO VARIANT: one sweep worker in the background, its log OUT/worker_NAME.log
 run() {
   spread sweep --benchmarks tabletop_spatial --seeds "$2" --preset long --out "$OUT" --algos "$3" \
     --variant "$4" --override device.num_threads=1 --backend sequential --no-report \
     > "$OUT/worker_$1.log" 2>&1 &
 }
-# wait_pair: archive every 5 minutes until both workers end; fail if one was stopped by a signal
-wait_pair() {
-  local a=$1 b=$2
-  while kill -0 "$a" 2>/dev/null || kill -0 "$b" 2>/dev/null; do sleep 300; archive; done
-  local ra=0 rb=0
-  wait "$a" || ra=$?
-  wait "$b" || rb=$?
-  archive
-  [ $ra -lt 128 ] && [ $rb -lt 128 ]
-}
-
 run ablation_sum1e-4 0 spread "$SUM_1E4"; a=$!
 run ablation_no_features 0 spread "$NO_FEATURES"; b=$!
 wait_pair $a $b || exit 1

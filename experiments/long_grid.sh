@@ -27,23 +27,14 @@ mkdir -p "$OUT" "$ARCHIVE"
 
 common=(--benchmarks "${SUITES[@]}" --seeds "${SEEDS[@]}" --preset long --out "$OUT"
         --override device.num_threads=1 --backend sequential --no-report)
-archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null || true; }
-# pair ALGO_A VARIANT_A ALGO_B VARIANT_B: two sweep workers side by side, archiving every 5 minutes;
-# fails when a worker was stopped by a signal (exit >= 128), so a stopped grid does not go on
+# shellcheck source=experiments/sweep_workers.sh
+source "$HERE/sweep_workers.sh"
+# pair ALGO_A VARIANT_A ALGO_B VARIANT_B: two sweep workers side by side (sweep_workers.sh)
 pair() {
   spread sweep "${common[@]}" --algos "$1" --variant "$2" > "$OUT/worker_$1.log" 2>&1 &
   local a=$!
   spread sweep "${common[@]}" --algos "$3" --variant "$4" > "$OUT/worker_$3.log" 2>&1 &
-  local b=$!
-  while kill -0 $a 2>/dev/null || kill -0 $b 2>/dev/null; do
-    sleep 300
-    archive
-  done
-  local ra=0 rb=0
-  wait $a || ra=$?
-  wait $b || rb=$?
-  archive
-  [ $ra -lt 128 ] && [ $rb -lt 128 ]
+  wait_pair $a $!
 }
 pair spread "$DISTILL" er default || exit 1
 pair m2distill "$DISTILL" sequential default || exit 1   # the other two, once the first two are done
