@@ -391,6 +391,22 @@ def test_archive_runs_names_a_corrupt_file(grid, tmp_path):
     assert "Traceback" not in result.stderr
 
 
+def test_archive_runs_names_a_corrupt_evaluation_and_writes_nothing(grid, tmp_path):
+    runs = tmp_path / "runs"
+    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    results = json.loads((run_dir / "results.json").read_text())
+    results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos")  # archivable but for the eval
+    (run_dir / "results.json").write_text(json.dumps(results))
+    (run_dir / "eval" / "heldout").mkdir(parents=True)
+    (run_dir / "eval" / "heldout" / "eval.json").write_text('{"success_rate": 0.')  # a cut-off write
+    dest = tmp_path / "archive"
+    command = [sys.executable, str(EXPERIMENTS / "archive_runs.py"), str(runs), str(dest)]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1 and "heldout/eval.json: not JSON" in result.stderr
+    assert "Traceback" not in result.stderr and not dest.exists()
+
+
 @pytest.mark.slow
 def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     """experiments/libero_cpu.sh end to end on the embedded benchmark's smoke preset (its LIBERO
