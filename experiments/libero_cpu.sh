@@ -27,10 +27,13 @@ mkdir -p "$OUT" "$ARCHIVE"
 [ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"   # a fresh machine: skip what is archived
 
 # one run at a time with the whole machine, Sequential first: it trains the first stage that SPREAD
-# then loads (spread/training/first_stage.py)
-spread sweep --benchmarks "$BENCH" --algos "${METHODS[@]}" --seeds 0 --preset "$PRESET" --out "$OUT" \
-  --backend sequential --no-report
-python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null
+# then loads (spread/training/first_stage.py); each run is archived as soon as it finishes, and all
+# runs are trained before any is evaluated, so a cut-off session still has every success matrix
+for method in "${METHODS[@]}"; do
+  spread sweep --benchmarks "$BENCH" --algos "$method" --seeds 0 --preset "$PRESET" --out "$OUT" \
+    --backend sequential --no-report
+  python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null
+done
 
 for run in "$OUT/$BENCH"/*/*/seed0; do
   rel="${run#"$OUT"/}"

@@ -436,5 +436,6 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     # Sequential trained the first stage, SPREAD loaded it
     assert json.loads((spread_run / "results.json").read_text())["first_stage_shared"] is True
     again = subprocess.run(command, capture_output=True, text=True, env=env)
-    assert again.returncode == 0 and "2 skipped (already complete)" in again.stdout + again.stderr
+    assert again.returncode == 0  # one sweep per method, each run archived as it finished
+    assert (again.stdout + again.stderr).count("1 skipped (already complete)") == 2
     assert "init states): success" not in again.stdout  # every evaluation archived: none runs again
