@@ -5,6 +5,7 @@
     python experiments/probe_policy.py RUN_DIR STAGE --reproduce
     python experiments/probe_policy.py RUN_DIR STAGE --bn-draws 4
     python experiments/probe_policy.py RUN_DIR STAGE --instruction-sensitivity
+    python experiments/probe_policy.py RUN_DIR STAGE --open-loop
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
@@ -56,6 +57,16 @@ hands the GMM head) is printed, with the shift of the GMM's mean action (L2, in 
 action units, per step). A policy trained on one task can be asked this too, which shows what a
 distillation teacher holds its student to. The batches come from the run's demonstrations, as for
 ``--bn-draws``; nothing is written to RUN_DIR.
+``--open-loop``: does the policy reproduce its demonstrations, without a rollout? At every step of
+each learnt task's demonstrations the policy gets the window evaluation would give it there (the
+last ``data.seq_len`` frames up to that step) and its most likely action (the mean of the GMM's
+heaviest mode) is compared with the demonstrated one: the RMSE of each translation axis divided by
+that axis's spread in the demos (1.0 = no better than a constant), and the share of steps whose
+gripper command has the demonstrated sign (top mode, and expected under the mixture's weights, as
+evaluation samples it). Demos the run trained on (the file's first ``data.n_demos``) and any
+further ones in the file are reported apart. A policy that fails closed-loop but fits here has a
+rollout problem (compounding error, a state the demos never visit); one that does not fit here is
+under-trained or too small for the inputs. docs/libero.md has what it measured on LIBERO-OBJECT.
 """
 
 from __future__ import annotations
@@ -96,6 +107,7 @@ def main() -> None:
     mode.add_argument(
         "--instruction-sensitivity", action="store_true", help="token change when the instruction is swapped"
     )
+    mode.add_argument("--open-loop", action="store_true", help="the policy's actions on its demonstrations")
     mode.add_argument(
         "--teacher-floor", type=int, default=0, metavar="N", help="distillation terms at identical weights"
     )
@@ -142,6 +154,8 @@ def main() -> None:
         if len({k for stage in results["stages"] for k in stage}) < 2:
             parser.error(f"{args.run_dir}'s stream has one task: there is no other instruction to swap in")
         return instruction_sensitivity(args.stage, results, cfg, policy, embeddings, learnt)
+    if args.open_loop:
+        return open_loop(args.run_dir, args.stage, results, cfg, bench, policy, embeddings, learnt)
     if args.teacher_floor < 0:
         parser.error(f"--teacher-floor must be >= 0; got {args.teacher_floor}")
     if args.teacher_floor:
@@ -354,6 +368,70 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
             for other in others:
                 changes = " | ".join(f"{math.sqrt(sums[other][n] / norms[n]):.3f}" for n in names)
                 print(f"task {own} | task {other} | {changes} | {shifts[other] / count:.3f}", flush=True)
+
+
+@torch.no_grad()
+def open_loop(
+    run_dir: Path, stage: int, results: dict, cfg, bench, policy, embeddings, learnt: list[int]
+) -> None:
+    """The policy's most likely action at every demonstrated step against the demonstrated one."""
+    from spread.data.dataset import SequenceDataset
+    from spread.training.trainer import ensure_demos, resolve_demo_dir
+
+    print(
+        f"{results['algo']} on {results['benchmark']}, policy after stage {stage}: open-loop actions on "
+        "the demonstrations (RMSE / demo spread per axis; gripper command sign agreement)"
+    )
+    print("task | demos | steps | x | y | z | gripper (top mode) | gripper (expected)")
+    policy.eval()
+    order = results["task_order"]
+    demo_dir = resolve_demo_dir(cfg, run_dir)
+    paths = ensure_demos(bench, demo_dir, learnt, cfg.data.n_demos, cfg.data.image_size, False)
+    for task, path in zip(learnt, paths):
+        position = order.index(task)
+        every = SequenceDataset.from_file(path, embeddings[position], seq_len=cfg.data.seq_len)
+        n_trained = min(cfg.data.n_demos or len(every.demo_lengths), len(every.demo_lengths))
+        splits = {"trained": range(n_trained), "held out": range(n_trained, len(every.demo_lengths))}
+        spread_ = every.frames["actions"][:, :3].std(0)
+        starts = np.cumsum([0, *every.demo_lengths])
+        for split, demos in splits.items():
+            if not demos:
+                continue
+            rows = [_demo_actions(policy, every, int(starts[d]), every.demo_lengths[d]) for d in demos]
+            top = torch.cat([r[0] for r in rows])
+            grip_expected = torch.cat([r[1] for r in rows])
+            truth = torch.cat([r[2] for r in rows])
+            rmse = (top[:, :3] - truth[:, :3]).pow(2).mean(0).sqrt() / spread_
+            agree = ((top[:, 6] > 0) == (truth[:, 6] > 0)).float().mean().item()
+            axes = " | ".join(f"{v:.2f}" for v in rmse.tolist())
+            print(
+                f"task {task} | {split} ({len(demos)}) | {len(truth)} | {axes} | {agree:.3f} | "
+                f"{grip_expected.mean().item():.3f}",
+                flush=True,
+            )
+
+
+def _demo_actions(policy, dataset, start: int, length: int):
+    """(top-mode action, expected gripper-sign agreement, demonstrated action) at each step of a demo.
+
+    The window ending at step t is the dataset window starting at t - L + 1, read at its last
+    position; before step L - 1 it is the demo's first window read at position t (the causal
+    transformer sees frames 0..t there, as evaluation's shorter early windows give it).
+    """
+    from spread.data.dataset import to_policy_batch
+
+    seq = dataset.seq_len
+    steps = torch.arange(length)
+    window = start + (steps - seq + 1).clamp_min(0)
+    position = steps.clamp_max(seq - 1)
+    batch = to_policy_batch(dataset.gather(window), "cpu")
+    dist = policy(batch).dist
+    weights = dist.mixture_distribution.probs[steps, position]  # (T, K)
+    means = dist.component_distribution.mean[steps, position]  # (T, K, A)
+    top = means[steps, weights.argmax(-1)]
+    truth = batch["actions"][steps, position]
+    right_sign = (means[..., 6] > 0) == (truth[:, None, 6] > 0)
+    return top, (weights * right_sign).sum(-1), truth
 
 
 if __name__ == "__main__":

@@ -191,6 +191,47 @@ def test_probe_policy_instruction_sensitivity_matches_the_language_token_compute
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # nothing written
 
 
+def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would_give(grid, tmp_path):
+    from spread.benchmarks import get_benchmark
+    from spread.data.dataset import SequenceDataset
+    from spread.training.checkpoint import load_policy
+    from spread.training.trainer import ensure_demos, load_run_config, task_embeddings
+
+    run_dir, results = copy_run(grid, "er", tmp_path)
+    config = json.loads((run_dir / "config.json").read_text())
+    config["data"]["n_demos"] = 1  # the file's second demo is then one the run did not train on
+    (run_dir / "config.json").write_text(json.dumps(config))
+    rows = [line.split(" | ") for line in probe(run_dir, "--open-loop").splitlines()]
+    rows = [row for row in rows if row[0].startswith("task ")]  # the header's first cell is "task"
+    assert [row[:2] for row in rows] == [
+        ["task 0", "trained (1)"], ["task 0", "held out (1)"],
+        ["task 1", "trained (1)"], ["task 1", "held out (1)"],
+    ]  # fmt: skip
+    assert all(0 <= float(row[6]) <= 1 and 0 <= float(row[7]) <= 1 for row in rows)
+    # the action at step t, computed directly: the demo's frames max(0, t-L+1)..t as one window
+    script = load_script("probe_policy")
+    cfg = load_run_config(run_dir)
+    bench = get_benchmark(results["benchmark"])
+    embedding = task_embeddings(cfg, bench, results["task_order"])[0]
+    (path,) = ensure_demos(bench, Path(cfg.data.demo_dir), results["task_order"][:1], 1, cfg.data.image_size)
+    dataset = SequenceDataset.from_file(path, embedding, seq_len=cfg.data.seq_len)
+    policy = load_policy(run_dir / "policies" / "stage_1")
+    length, seq = dataset.demo_lengths[0], cfg.data.seq_len
+    top, _, truth = script._demo_actions(policy, dataset, 0, length)
+    assert top.shape == truth.shape == (length, 7)
+    for t in (0, seq - 2, seq - 1, length - 1):
+        frames = torch.arange(max(0, t - seq + 1), t + 1)
+        window = {k: v[frames][None] for k, v in dataset.frames.items() if k != "actions"}
+        window = {k: v.float() / 255 if v.dtype == torch.uint8 else v for k, v in window.items()}
+        window["task_emb"] = embedding[None]
+        with torch.no_grad():
+            dist = policy(window).dist
+        weights = dist.mixture_distribution.probs[0, -1]
+        expected = dist.component_distribution.mean[0, -1, weights.argmax()]
+        assert torch.allclose(top[t], expected, atol=1e-5), t
+        assert torch.equal(truth[t], dataset.frames["actions"][t])
+
+
 def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_tasks_to_come(grid):
     run_dir = grid / "tabletop_object" / "spread" / "default" / "seed0"
     script = str(EXPERIMENTS / "probe_policy.py")
