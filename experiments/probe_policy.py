@@ -411,6 +411,7 @@ def open_loop(
             )
 
 
+@torch.no_grad()
 def _demo_actions(policy, dataset, start: int, length: int):
     """(top-mode action, expected gripper-sign agreement, demonstrated action) at each step of a demo.
 
