@@ -403,6 +403,23 @@ def test_unsupported_goals_are_named():
         make_expert(libero_10.bddl_file(multi))
 
 
+def test_demo_init_states_start_the_robot_as_the_official_states_do(object_bench, object_env):
+    """The arm at its initial joints plus noise of the official states' size, the gripper at its
+    initial opening, at rest: a soft reset alone left the arm without noise and the fingers moving,
+    a start no evaluation episode has."""
+    states, official = object_bench.demo_init_states(0, 16), object_bench.init_states(0)
+    robot, nq = object_env.libero.env.robots[0], object_env.sim.model.nq
+    arm = 1 + np.asarray(robot._ref_joint_pos_indexes)  # flat state: time, qpos, qvel
+    fingers = 1 + np.asarray(robot._ref_gripper_joint_pos_indexes)
+    velocities = 1 + nq + np.r_[robot._ref_joint_vel_indexes, robot._ref_gripper_joint_vel_indexes]
+    for starts in (official, states):  # the official states are what the demo starts must match
+        assert 0.01 < starts[:, arm].std(axis=0).mean() < 0.03
+        assert np.abs(starts[:, arm].mean(axis=0) - robot.init_qpos).max() < 0.02
+    np.testing.assert_allclose(states[:, fingers], official[:16, fingers], atol=1e-6)
+    np.testing.assert_allclose(official[:, velocities], 0.0, atol=1e-8)
+    np.testing.assert_allclose(states[:, velocities], 0.0, atol=1e-8)
+
+
 def test_demo_init_states_are_apart_from_official(object_bench, object_env):
     states = object_bench.demo_init_states(0, 2)
     official = object_bench.init_states(0)

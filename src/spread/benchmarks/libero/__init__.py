@@ -34,12 +34,18 @@ def _language(task_name: str) -> str:
     return " ".join(task_name.split("_"))
 
 
+# the version recorded demonstrations carry ("" until December 2026); bumped when they go stale:
+# 1: demonstration starts have the official init states' robot part (noisy arm, gripper at rest)
+VERSION = "1"
+
+
 class LiberoBenchmark(Benchmark):
     """A LIBERO suite. Picklable: holds names and paths only; envs are built on demand."""
 
     max_steps = MAX_STEPS
     settle_steps = SETTLE_STEPS
     image_convention = "flipped"  # as LIBERO renders and as its official datasets store images
+    version = VERSION
 
     def __init__(self, name: str):
         if name not in SUITES:
@@ -139,4 +145,4 @@ def make_benchmark(name: str, **kwargs) -> LiberoBenchmark:
     return LiberoBenchmark(name)
 
 
-__all__ = ["LiberoBenchmark", "LiberoSetupError", "make_benchmark", "MAX_STEPS", "SETTLE_STEPS"]
+__all__ = ["LiberoBenchmark", "LiberoSetupError", "make_benchmark", "MAX_STEPS", "SETTLE_STEPS", "VERSION"]

@@ -27,6 +27,9 @@ OBS_KEY_MAP = {
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 # demonstration starts are sampled with seeds offset by this, far from any seed LIBERO used
 DEMO_SEED_OFFSET = 1_000_003
+# the arm's start noise in LIBERO's official init states: robosuite's "default" initialization
+# noise (gaussian, rad), which LIBERO's BDDLBaseDomain asks for; measured std there 0.019-0.020
+ROBOT_INIT_NOISE = 0.02
 
 
 def _quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
@@ -251,8 +254,9 @@ class LiberoEnv(gym.Env):
         return self.sim.render(camera_name=CAMERAS[0], width=self.image_size, height=self.image_size)
 
     def sample_init_states(self, n: int, seed: int) -> np.ndarray:
-        """Fresh starts from LIBERO's own placement sampler (for demonstrations, apart from the
-        official evaluation states): a soft reset re-samples every object's placement."""
+        """Fresh starts drawn as LIBERO's official evaluation states were (for demonstrations, apart
+        from those): a soft reset re-samples every object's placement from LIBERO's own sampler,
+        then the robot is put where the official states have it (``_official_robot_start``)."""
         if n <= 0:
             raise ValueError(f"n must be positive; got {n}")
         states = []
@@ -260,8 +264,24 @@ class LiberoEnv(gym.Env):
             for _ in range(n):
                 self.libero.env.hard_reset = False
                 self.libero.reset()
+                self._official_robot_start()
                 states.append(self.get_state())
         return np.stack(states)
+
+    def _official_robot_start(self) -> None:
+        """The arm at its initial joints plus gaussian noise of ROBOT_INIT_NOISE rad, the gripper at
+        its initial opening, both at rest: the official init states' robot part. The soft reset
+        alone leaves the arm exactly at its initial joints (LIBERO's env wrapper builds robosuite
+        without initialization noise) and the fingers half a step into opening, a start no
+        evaluation episode has."""
+        robot = self.libero.env.robots[0]
+        data = self.sim.data
+        arm = robot._ref_joint_pos_indexes
+        data.qpos[arm] = np.asarray(robot.init_qpos) + np.random.randn(len(arm)) * ROBOT_INIT_NOISE
+        data.qpos[robot._ref_gripper_joint_pos_indexes] = robot.gripper.init_qpos
+        data.qvel[robot._ref_joint_vel_indexes] = 0.0
+        data.qvel[robot._ref_gripper_joint_vel_indexes] = 0.0
+        self.sim.forward()
 
     def close(self):
         if getattr(self, "libero", None) is not None:
