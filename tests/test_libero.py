@@ -404,9 +404,9 @@ def test_unsupported_goals_are_named():
 
 
 def test_demo_init_states_start_the_robot_as_the_official_states_do(object_bench, object_env):
-    """The arm at its initial joints plus noise of the official states' size, the gripper at its
-    initial opening, at rest: a soft reset alone left the arm without noise and the fingers moving,
-    a start no evaluation episode has."""
+    """The arm at its initial joints plus noise of the official states' size (a soft reset alone
+    left it without noise, a start no evaluation episode has), the gripper and all velocities as
+    in the official states."""
     states, official = object_bench.demo_init_states(0, 16), object_bench.init_states(0)
     robot, nq = object_env.libero.env.robots[0], object_env.sim.model.nq
     arm = 1 + np.asarray(robot._ref_joint_pos_indexes)  # flat state: time, qpos, qvel

@@ -35,7 +35,7 @@ def _language(task_name: str) -> str:
 
 
 # the version recorded demonstrations carry ("" until December 2026); bumped when they go stale:
-# 1: demonstration starts have the official init states' robot part (noisy arm, gripper at rest)
+# 1: demonstration starts have the official init states' arm noise (they had none)
 VERSION = "1"
 
 

@@ -256,7 +256,7 @@ class LiberoEnv(gym.Env):
     def sample_init_states(self, n: int, seed: int) -> np.ndarray:
         """Fresh starts drawn as LIBERO's official evaluation states were (for demonstrations, apart
         from those): a soft reset re-samples every object's placement from LIBERO's own sampler,
-        then the robot is put where the official states have it (``_official_robot_start``)."""
+        then the arm is given the official states' start noise (``_official_robot_start``)."""
         if n <= 0:
             raise ValueError(f"n must be positive; got {n}")
         states = []
@@ -269,18 +269,13 @@ class LiberoEnv(gym.Env):
         return np.stack(states)
 
     def _official_robot_start(self) -> None:
-        """The arm at its initial joints plus gaussian noise of ROBOT_INIT_NOISE rad, the gripper at
-        its initial opening, both at rest: the official init states' robot part. The soft reset
-        alone leaves the arm exactly at its initial joints (LIBERO's env wrapper builds robosuite
-        without initialization noise) and the fingers half a step into opening, a start no
-        evaluation episode has."""
+        """The arm at its initial joints plus gaussian noise of ROBOT_INIT_NOISE rad, as in the
+        official init states. A soft reset alone leaves it exactly at its initial joints (LIBERO's
+        env wrapper builds robosuite without initialization noise), a start no evaluation episode
+        has; the gripper and every velocity it already leaves as the official states have them."""
         robot = self.libero.env.robots[0]
-        data = self.sim.data
         arm = robot._ref_joint_pos_indexes
-        data.qpos[arm] = np.asarray(robot.init_qpos) + np.random.randn(len(arm)) * ROBOT_INIT_NOISE
-        data.qpos[robot._ref_gripper_joint_pos_indexes] = robot.gripper.init_qpos
-        data.qvel[robot._ref_joint_vel_indexes] = 0.0
-        data.qvel[robot._ref_gripper_joint_vel_indexes] = 0.0
+        self.sim.data.qpos[arm] = np.asarray(robot.init_qpos) + np.random.randn(len(arm)) * ROBOT_INIT_NOISE
         self.sim.forward()
 
     def close(self):
