@@ -7,9 +7,11 @@ by runs that trained every stage themselves.
 import json
 import warnings
 
+import h5py
 import pytest
 
 from spread.algos import build_method
+from spread.data.hdf5 import read_task_demos
 from spread.training import resolve_config, run_training
 from spread.training.first_stage import FirstStageWarning
 from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable
@@ -70,6 +72,19 @@ def test_another_seed_or_setting_does_not_match(demo_dir, tmp_path):
     cache = tmp_path / "first_stages"
     _run("sequential", "smoke", [], demo_dir, tmp_path / "seq", cache)
     other = _run("er", "smoke", ["train.lr=0.002"], demo_dir, tmp_path / "er", cache)
+    assert "first_stage_shared" not in other
+    assert len(list(cache.glob("*.safetensors"))) == 2
+
+
+def test_other_demonstrations_do_not_match(tmp_path):
+    """The same config and code on re-recorded (or replaced) demo files is another first stage."""
+    cache, demos = tmp_path / "first_stages", tmp_path / "demos"
+    _run("sequential", "smoke", [], demos, tmp_path / "seq", cache)
+    for path in (demos / "smoke").glob("*.hdf5"):  # in place: the config (data.demo_dir) is the same
+        with h5py.File(path, "r+") as handle:
+            handle["data"].attrs["note"] = "re-recorded"  # other bytes, the same attributes checked
+        assert read_task_demos(path, load_states=False).actions  # still a valid demo file
+    other = _run("er", "smoke", [], demos, tmp_path / "er", cache)
     assert "first_stage_shared" not in other
     assert len(list(cache.glob("*.safetensors"))) == 2
 

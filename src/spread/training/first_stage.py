@@ -9,10 +9,11 @@ loads that instead of training, and from there runs exactly as if it had trained
 about a fifth of a `long` run.
 
 The key is everything that can change the first stage: the whole config except its ``algo``
-section, the library versions, and the source of this package (a snapshot from other code is
-never reused). A method opts in through ``Method.shares_first_stage``. A run holds the key's lock
-while it trains the stage, so a second run with the same key (a parallel sweep worker) waits for
-it instead of training it too. A snapshot that fails to load is reported in one warning and the
+section, the library versions, the source of this package (a snapshot from other code is never
+reused) and the checksums of the first stage's demo files (nor one from other demonstrations). A
+method opts in through ``Method.shares_first_stage``. A run holds the key's lock while it trains
+the stage, so a second run with the same key (a parallel sweep worker) waits for it instead of
+training it too. A snapshot that fails to load is reported in one warning and the
 stage is trained again, which rewrites it.
 """
 
@@ -47,10 +48,14 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
-def first_stage_key(config: dict, versions: dict[str, str]) -> str:
-    """The cache key of a run's first stage: its config without ``algo``, versions, source."""
+def first_stage_key(config: dict, versions: dict[str, str], demo_digests: list[str]) -> str:
+    """The cache key of a run's first stage: its config without ``algo``, versions, source, and the
+    sha256 of the demo files it learns from (re-recorded or replaced demos are other data)."""
     shared = {section: value for section, value in config.items() if section != "algo"}
-    blob = json.dumps({"config": shared, "versions": versions, "source": source_digest()}, sort_keys=True)
+    blob = json.dumps(
+        {"config": shared, "versions": versions, "source": source_digest(), "demos": demo_digests},
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 

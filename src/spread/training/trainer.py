@@ -37,6 +37,7 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
+from spread.files import sha256_file
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
@@ -199,6 +200,7 @@ class Trainer:
         shared = first_stage_cache is not None and self.method.shares_first_stage
         self.first_stages = FirstStageCache(first_stage_cache) if shared else None
         self._first_stage_hold = contextlib.ExitStack()  # the first stage's lock while it trains
+        self._first_stage_demo_digests: list[str] | None = None
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -237,6 +239,7 @@ class Trainer:
             self.task_datasets.append(dataset.to(self.device))
         self.embeddings = embeddings
         self.demo_dir = demo_dir
+        self.demo_files = paths
         first = self.task_datasets[0]
         self.joint_dim = int(first.frames["joint_states"].shape[-1])
         self.gripper_dim = int(first.frames["gripper_states"].shape[-1])
@@ -673,7 +676,10 @@ class Trainer:
 
     # -- the first stage shared between methods (first_stage.py) --------------------------------
     def _first_stage_key(self) -> str:
-        return first_stage_key(self.cfg.to_dict(), versions())
+        if self._first_stage_demo_digests is None:  # hashed once: the key is asked before and after
+            files = [self.demo_files[position] for position in self.stages[0]]
+            self._first_stage_demo_digests = [sha256_file(path) for path in files]
+        return first_stage_key(self.cfg.to_dict(), versions(), self._first_stage_demo_digests)
 
     def _save_first_stage(self, best_state: dict, best_epoch: int) -> None:
         if self.first_stages is None:
