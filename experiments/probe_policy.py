@@ -392,7 +392,7 @@ def open_loop(
         every = SequenceDataset.from_file(path, embeddings[position], seq_len=cfg.data.seq_len)
         n_trained = min(cfg.data.n_demos or len(every.demo_lengths), len(every.demo_lengths))
         splits = {"trained": range(n_trained), "held out": range(n_trained, len(every.demo_lengths))}
-        spread_ = every.frames["actions"][:, :3].std(0)
+        axis_spread = every.frames["actions"][:, :3].std(0)
         starts = np.cumsum([0, *every.demo_lengths])
         for split, demos in splits.items():
             if not demos:
@@ -401,7 +401,7 @@ def open_loop(
             top = torch.cat([r[0] for r in rows])
             grip_expected = torch.cat([r[1] for r in rows])
             truth = torch.cat([r[2] for r in rows])
-            rmse = (top[:, :3] - truth[:, :3]).pow(2).mean(0).sqrt() / spread_
+            rmse = (top[:, :3] - truth[:, :3]).pow(2).mean(0).sqrt() / axis_spread
             agree = ((top[:, 6] > 0) == (truth[:, 6] > 0)).float().mean().item()
             axes = " | ".join(f"{v:.2f}" for v in rmse.tolist())
             print(

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import os
 import platform
 import random
@@ -200,7 +201,6 @@ class Trainer:
         shared = first_stage_cache is not None and self.method.shares_first_stage
         self.first_stages = FirstStageCache(first_stage_cache) if shared else None
         self._first_stage_hold = contextlib.ExitStack()  # the first stage's lock while it trains
-        self._first_stage_demo_digests: list[str] | None = None
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -675,10 +675,11 @@ class Trainer:
         self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
 
     # -- the first stage shared between methods (first_stage.py) --------------------------------
+    @functools.cached_property  # hashed once: the key is asked before the first stage and after it
+    def _first_stage_demo_digests(self) -> list[str]:
+        return [sha256_file(self.demo_files[position]) for position in self.stages[0]]
+
     def _first_stage_key(self) -> str:
-        if self._first_stage_demo_digests is None:  # hashed once: the key is asked before and after
-            files = [self.demo_files[position] for position in self.stages[0]]
-            self._first_stage_demo_digests = [sha256_file(path) for path in files]
         return first_stage_key(self.cfg.to_dict(), versions(), self._first_stage_demo_digests)
 
     def _save_first_stage(self, best_state: dict, best_epoch: int) -> None:
