@@ -60,8 +60,9 @@ distillation teacher holds its student to. The batches come from the run's demon
 ``--open-loop``: does the policy reproduce its demonstrations, without a rollout? At every step of
 each learnt task's demonstrations the policy gets the window evaluation would give it there (the
 last ``data.seq_len`` frames up to that step) and its most likely action (the mean of the GMM's
-heaviest mode) is compared with the demonstrated one: the RMSE of each translation axis divided by
-that axis's spread in the demos (1.0 = no better than a constant), and the share of steps whose
+heaviest mode) is compared with the demonstrated one: the RMSE of each translation and rotation axis
+divided by that axis's spread in the demos (1.0 = no better than a constant; "n/a" for an axis
+the demos hold constant), and the share of steps whose
 gripper command has the demonstrated sign (top mode, and expected under the mixture's weights, as
 evaluation samples it). Demos the run trained on (the file's first ``data.n_demos``) and any
 further ones in the file are reported apart. A policy that fails closed-loop but fits here has a
@@ -382,7 +383,7 @@ def open_loop(
         f"{results['algo']} on {results['benchmark']}, policy after stage {stage}: open-loop actions on "
         "the demonstrations (RMSE / demo spread per axis; gripper command sign agreement)"
     )
-    print("task | demos | steps | x | y | z | gripper (top mode) | gripper (expected)")
+    print("task | demos | steps | x | y | z | rx | ry | rz | gripper (top mode) | gripper (expected)")
     policy.eval()
     order = results["task_order"]
     demo_dir = resolve_demo_dir(cfg, run_dir)
@@ -392,7 +393,7 @@ def open_loop(
         every = SequenceDataset.from_file(path, embeddings[position], seq_len=cfg.data.seq_len)
         n_trained = min(cfg.data.n_demos or len(every.demo_lengths), len(every.demo_lengths))
         splits = {"trained": range(n_trained), "held out": range(n_trained, len(every.demo_lengths))}
-        axis_spread = every.frames["actions"][:, :3].std(0)
+        axis_spread = every.frames["actions"][:, :6].std(0)
         starts = np.cumsum([0, *every.demo_lengths])
         for split, demos in splits.items():
             if not demos:
@@ -401,9 +402,10 @@ def open_loop(
             top = torch.cat([r[0] for r in rows])
             grip_expected = torch.cat([r[1] for r in rows])
             truth = torch.cat([r[2] for r in rows])
-            rmse = (top[:, :3] - truth[:, :3]).pow(2).mean(0).sqrt() / axis_spread
+            rmse = (top[:, :6] - truth[:, :6]).pow(2).mean(0).sqrt() / axis_spread
             agree = ((top[:, 6] > 0) == (truth[:, 6] > 0)).float().mean().item()
-            axes = " | ".join(f"{v:.2f}" for v in rmse.tolist())
+            # an axis the demonstrations never move (a constant command) has no spread to compare with
+            axes = " | ".join(f"{v:.2f}" if s > 0 else "n/a" for v, s in zip(rmse.tolist(), axis_spread))
             print(
                 f"task {task} | {split} ({len(demos)}) | {len(truth)} | {axes} | {agree:.3f} | "
                 f"{grip_expected.mean().item():.3f}",

@@ -207,7 +207,8 @@ def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would
         ["task 0", "trained (1)"], ["task 0", "held out (1)"],
         ["task 1", "trained (1)"], ["task 1", "held out (1)"],
     ]  # fmt: skip
-    assert all(0 <= float(row[6]) <= 1 and 0 <= float(row[7]) <= 1 for row in rows)
+    assert all(0 <= float(row[9]) <= 1 and 0 <= float(row[10]) <= 1 for row in rows)  # gripper
+    assert all(row[i] == "n/a" or float(row[i]) >= 0 for row in rows for i in range(3, 9))  # 6 axes
     # the action at step t, computed directly: the demo's frames max(0, t-L+1)..t as one window
     script = load_script("probe_policy")
     cfg = load_run_config(run_dir)
