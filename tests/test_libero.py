@@ -369,7 +369,7 @@ def test_expert_solves_a_task_and_demo_round_trips(object_env, object_bench, tmp
 
 @pytest.mark.parametrize(
     "task, max_steps",
-    [(0, 300), (7, 300), (5, 300), (3, 600)],
+    [(0, 300), (7, 300), (5, 600), (3, 600)],  # 600: LIBERO's budget (a jittered push takes 140-315)
     ids=["open_drawer", "turn_on_stove", "push_plate", "set_aside_open_and_place"],
 )
 def test_goal_experts(task, max_steps):
@@ -433,3 +433,27 @@ def test_demo_init_states_are_apart_from_official(object_bench, object_env):
         object_env.reset(options={"init_state": 0, "split": "train"})
     with pytest.raises(ValueError, match="unknown reset options"):
         object_env.reset(options={"init_sate": 0})
+
+
+def test_expert_commands_carry_hand_jitter_drawn_from_the_episode_generator(object_bench, object_env):
+    """Every motion command varies (rotation too: without jitter it barely moved, std ~0.005, and
+    the GMM's near-zero scales there swamped BC's gradients), and the episode's generator fixes
+    the jitter, so a recorded demo reruns exactly."""
+
+    def commands(seed: int, steps: int = 40) -> np.ndarray:
+        expert = object_bench.expert(0)
+        obs, _ = object_env.reset(seed=0, options={"init_state": 0})
+        expert.reset(object_env, np.random.default_rng(seed))
+        actions = []
+        for _ in range(steps):
+            actions.append(expert.act(obs, object_env))
+            obs, *_ = object_env.step(actions[-1])
+        return np.array(actions)
+
+    # (other first: an env's first episode after it is built differs from later ones by ~1e-4,
+    # likely the solver's warm start, which the flat state does not hold)
+    other, first, again = commands(2), commands(1), commands(1)
+    np.testing.assert_array_equal(first, again)
+    assert np.abs(first - other)[:, :6].min(axis=0).max() > 0  # another generator, other commands
+    assert (first[:, 3:6].std(axis=0) > 0.02).all(), first[:, 3:6].std(axis=0)
+    assert set(np.unique(first[:, 6])) <= {-1.0, 1.0}  # the gripper command stays binary

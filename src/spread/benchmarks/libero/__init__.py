@@ -36,7 +36,8 @@ def _language(task_name: str) -> str:
 
 # the version recorded demonstrations carry ("" until December 2026); bumped when they go stale:
 # 1: demonstration starts have the official init states' arm noise (they had none)
-VERSION = "1"
+# 2: the scripted experts' commands carry hand jitter (experts.HAND_JITTER)
+VERSION = "2"
 
 
 class LiberoBenchmark(Benchmark):

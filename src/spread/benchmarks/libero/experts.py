@@ -42,6 +42,11 @@ from spread.benchmarks.libero.geometry import (
 OPEN, CLOSE = -1.0, 1.0
 POSITION_GAIN = 10.0
 ROTATION_GAIN = 2.0
+# Gaussian hand jitter on the six motion commands, its scale drawn per episode from this range (as
+# the tabletop experts do). Without it the rotation commands barely move (std 0.004-0.023 on
+# LIBERO-OBJECT task 0 against 0.2-0.6 for translation): the GMM's scales there shrink towards
+# their 1e-4 floor and their 1/sigma^2 gradients swamp the rest (docs/libero.md).
+HAND_JITTER = (0.03, 0.1)
 RIM_GRASPED = ("bowl", "ramekin", "plate")  # concave: pinch the rim, not the middle
 PUSHED = ("plate",)  # flat and wide: its rim is too low to pinch reliably; slide it
 
@@ -83,8 +88,11 @@ def make_expert(bddl_file):
 class _Arm:
     """Reads the gripper's pose and turns target poses into OSC_POSE actions."""
 
-    def __init__(self, env):
+    def __init__(self, env, rng: np.random.Generator | None = None):
         self.sim = env.sim
+        # the episode's jitter, from its generator (a demo reruns exactly); none without one
+        self.rng = rng
+        self.jitter = float(rng.uniform(*HAND_JITTER)) if rng is not None else 0.0
         robot = env.robosuite_env.robots[0]
         self.eef_site = robot.eef_site_id
         model = self.sim.model
@@ -154,6 +162,9 @@ class _Arm:
         translation = np.clip(POSITION_GAIN * (target - self.position), -1.0, 1.0)
         error = Rotation.from_matrix(wanted @ self.rotation.T).as_rotvec()
         rotation = np.clip(ROTATION_GAIN * error, -1.0, 1.0)
+        if self.jitter:
+            motion = np.concatenate([translation, rotation]) + self.rng.normal(0.0, self.jitter, 6)
+            translation, rotation = np.split(np.clip(motion, -1.0, 1.0), 2)
         return np.concatenate([translation, rotation, [gripper]])
 
 
@@ -195,7 +206,7 @@ class PickPlaceExpert:
 
     def reset(self, env, rng: np.random.Generator | None = None) -> None:
         self.rng = rng if rng is not None else np.random.default_rng()
-        self.arm = _Arm(env)
+        self.arm = _Arm(env, self.rng)
         robosuite_env = env.robosuite_env
         if self.obj not in robosuite_env.obj_body_id:
             raise UnsupportedTask(f"object {self.obj!r} not in this scene")
@@ -385,9 +396,9 @@ class _JointExpert:
     def _timed_out(self) -> bool:
         return self.phase_steps > self.TIMEOUT[self.phase]
 
-    def _bind(self, env, joint: str) -> None:
+    def _bind(self, env, joint: str, rng: np.random.Generator | None) -> None:
         model = env.sim.model._model
-        self.arm = _Arm(env)
+        self.arm = _Arm(env, rng if rng is not None else np.random.default_rng())
         self._data = env.sim.data._data
         self.joint = model.joint(joint).id
         self.qpos_address = model.jnt_qposadr[self.joint]
@@ -446,7 +457,7 @@ class OpenDrawerExpert(_JointExpert):
             return
         if not joints:
             raise UnsupportedTask(f"{self.region!r} is not a region of an articulated fixture in this scene")
-        self._bind(env, joints[0])
+        self._bind(env, joints[0], rng)
         if self._model.jnt_type[self.joint] != 2:  # mjJNT_SLIDE
             raise UnsupportedTask(f"{self.region!r} opens about a hinge; the expert opens sliding drawers")
         owner = robosuite_env.get_object(site.parent_name)
@@ -541,7 +552,7 @@ class TurnOnExpert(_JointExpert):
         ]  # mjJNT_HINGE
         if owner is None or not hinges:
             raise UnsupportedTask(f"{self.obj!r} has no knob (hinge joint) in this scene")
-        self._bind(env, hinges[0])
+        self._bind(env, hinges[0], rng)
         data, axis = self._data, self._data.xaxis[self.joint]
         if abs(axis[2]) < 0.9:
             raise UnsupportedTask(f"{self.obj!r}: the expert turns knobs on a vertical hinge")
