@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -161,3 +168,57 @@ def test_tabletop_cli_records_expert_demos(tmp_path):
     start = demos.states[0][0]
     assert start.shape == eval_states.shape[1:]
     assert not np.any(np.all(np.isclose(eval_states, start), axis=1))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def _recorded(partial) -> int:
+    with h5py.File(partial, "r") as f:
+        return sum("num_samples" in f[f"data/{name}"].attrs for name in f["data"])
+
+
+@pytest.mark.parametrize(
+    "workers, signum",
+    [(0, signal.SIGTERM), (1, signal.SIGTERM), (1, signal.SIGKILL)],
+    ids=["inline-sigterm", "worker-sigterm", "worker-parent-killed"],
+)
+def test_a_stopped_recording_stops_every_process_and_keeps_its_demos(tmp_path, workers, signum):
+    """`spread record` stopped by a signal: its worker stops too, after the demo it is on (before,
+    a SIGTERM or a killed parent left the worker recording on unseen, holding the file's lock),
+    the partial file keeps every finished demo, and nothing was published as finished."""
+    pytest.importorskip("spread.benchmarks.tabletop")
+    from spread.benchmarks import get_benchmark
+
+    name = get_benchmark("tabletop_object").task(0).name
+    final = tmp_path / f"{name}_demo.hdf5"
+    partial, lock = partial_path(final), final.with_name(final.name + ".lock")
+    argv = [sys.executable, "-m", "spread.cli", "record", "--benchmark", "tabletop_object", "--tasks", "0",
+            "--out", str(tmp_path), "--num-demos", "400", "--image-size", "16", "--workers", str(workers),
+            "--no-progress"]  # fmt: skip
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:
+        process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+    deadline = time.monotonic() + 120
+    while not (partial.exists() and partial.stat().st_size > 0) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)  # a few demos in
+    children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
+    process.send_signal(signum)
+    process.wait(timeout=120)
+    if signum == signal.SIGTERM:
+        assert process.returncode == 128 + signum, log.read_text()
+        assert "stopped by SIGTERM" in log.read_text().strip().splitlines()[-1]
+    # every process ends within one demo's time, the lock free
+    deadline = time.monotonic() + 20
+    while any(_alive(int(pid)) for pid in children):
+        assert time.monotonic() < deadline, "a recording process lives on"
+        time.sleep(0.2)
+    with open(lock) as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises while a process holds it
+    assert not final.exists()
+    assert 1 <= _recorded(partial) < 400

@@ -14,14 +14,21 @@ discarded with a warning; a finished file with fewer demos than asked for is ext
 One process records a file at a time: ``record_task`` holds an ``fcntl`` lock on
 ``<task_name>_demo.hdf5.lock`` beside it, so a second recorder of the same file (a second run
 sharing the demo cache) says once that it waits, and then reuses the file the first one finished.
+
+Stopping: under ``spread record``, SIGINT / SIGTERM stop every recording process after the demo
+it is on (``RecordingStopped``; the partial files keep every finished demo and the same command
+resumes), and a worker whose parent died stops the same way instead of recording on unseen.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import multiprocessing as mp
 import os
 import queue as queue_module
+import signal
+import sys
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -33,6 +40,7 @@ import numpy as np
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
 from spread.files import waiting_lock
+from spread.signals import StopRequest
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
 MIN_SUCCESS_RATE = 0.5
@@ -45,6 +53,23 @@ class ExpertFailure(RuntimeError):
 
 class RecordingError(RuntimeError):
     """Recording one task's demos failed in a worker process; names the task and the cause."""
+
+
+class RecordingStopped(Exception):
+    """SIGINT / SIGTERM stopped a recording between demos; the partial file resumes."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
+
+    def __reduce__(self):  # crosses from a worker process intact
+        return (type(self), (str(self), self.signum))
+
+
+# armed (its handlers installed) by `spread record` and in its worker processes only: a library
+# caller such as the trainer keeps its own signal handling
+STOP = StopRequest("after the demo being recorded; the partial file keeps every finished one")
 
 
 def _check_expert_action(action, task_name: str) -> np.ndarray:
@@ -227,6 +252,12 @@ def _record_task_locked(
                     if on_demo:
                         on_demo(1)
                 attempt += 1
+                if STOP.signum is not None:
+                    raise RecordingStopped(
+                        f"{task.name}: stopped by {signal.Signals(STOP.signum).name} after {writer.n_demos} "
+                        f"of {num_demos} demos, kept in {writer.partial}; the same command resumes",
+                        STOP.signum,
+                    )
         finally:
             env.close()
         return writer.finalize()
@@ -235,18 +266,43 @@ def _record_task_locked(
 # ------------------------------------------------------------------ many tasks, many processes
 
 _progress_queue = None  # set in each worker process
+_parent = None
 
 
-def _init_worker(progress_queue) -> None:
-    global _progress_queue
-    _progress_queue = progress_queue
+def _init_worker(progress_queue, parent: int) -> None:
+    global _progress_queue, _parent
+    _progress_queue, _parent = progress_queue, parent
+    # a worker only notes a signal (never stops mid-write): its parent forwards the one it got, and
+    # Ctrl-C reaches the whole process group as well
+    for signum in StopRequest.SIGNALS:
+        signal.signal(signum, _note_stop)
+    _stop_when_parent_dies()
+    if os.getppid() != parent:  # it died before the line above took effect
+        STOP.signum = signal.SIGTERM
+
+
+def _note_stop(signum, frame) -> None:
+    STOP.signum = signum
+
+
+def _stop_when_parent_dies() -> None:
+    """Have the kernel send SIGTERM when the parent dies (Linux's PR_SET_PDEATHSIG; elsewhere a
+    worker of a killed parent records its task to the end)."""
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
 
 
 def _record_task_in_worker(bench, task_index: int, out_dir: str, num_demos: int, kwargs: dict) -> str:
     def report(n: int) -> None:
         _progress_queue.put(n)
 
-    return str(record_task(bench, task_index, out_dir, num_demos, on_demo=report, **kwargs))
+    try:
+        return str(record_task(bench, task_index, out_dir, num_demos, on_demo=report, **kwargs))
+    except RecordingStopped as stop:
+        if os.getppid() != _parent:  # no one to report to: the pool would wait for work forever
+            os._exit(stop.exit_status)
+        raise
 
 
 def record_demos(
@@ -287,18 +343,36 @@ def record_demos(
         ctx = mp.get_context("spawn")
         progress_queue = ctx.Queue()
         with ProcessPoolExecutor(
-            min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(progress_queue,)
+            min(workers, len(tasks)),
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(progress_queue, os.getpid()),
         ) as pool:
             futures = [
                 pool.submit(_record_task_in_worker, bench, k, str(out_dir), num_demos, kwargs) for k in tasks
             ]
+            forwarded = False
             while not all(f.done() for f in futures):
+                if STOP.signum is not None and not forwarded:  # a signal to this process alone
+                    forwarded = True
+                    for future in futures:
+                        future.cancel()  # the tasks not started yet
+                    for child in mp.active_children():
+                        os.kill(child.pid, signal.SIGTERM)
                 try:
                     bar.update(progress_queue.get(timeout=0.2))
                 except queue_module.Empty:
                     pass
             while not progress_queue.empty():
                 bar.update(progress_queue.get())
+            stopped = [f.exception() for f in futures if not f.cancelled()]
+            stopped = [e for e in stopped if isinstance(e, RecordingStopped)]
+            if stopped:
+                raise stopped[0]
+            if any(f.cancelled() for f in futures):
+                unstarted = [k for k, f in zip(tasks, futures) if f.cancelled()]
+                name = signal.Signals(STOP.signum).name
+                raise RecordingStopped(f"stopped by {name} before tasks {unstarted} started", STOP.signum)
             paths = []
             for k, future in zip(tasks, futures):
                 try:
@@ -355,16 +429,17 @@ def run(args: argparse.Namespace) -> int:
     bench = get_benchmark(args.benchmark)
     tasks = args.tasks if args.tasks is not None else list(range(bench.n_tasks))
     workers = args.workers if args.workers is not None else min(len(tasks), os.cpu_count() or 1)
-    paths = record_demos(
-        bench,
-        args.out,
-        tasks,
-        args.num_demos,
-        workers=workers,
-        image_size=args.image_size,
-        seed=args.seed,
-        progress=not args.no_progress,
-    )
+    with STOP:
+        paths = record_demos(
+            bench,
+            args.out,
+            tasks,
+            args.num_demos,
+            workers=workers,
+            image_size=args.image_size,
+            seed=args.seed,
+            progress=not args.no_progress,
+        )
     for path in paths:
         print(path)
     return 0

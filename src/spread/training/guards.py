@@ -1,11 +1,9 @@
-"""What stops a run cleanly: a NaN / inf on the device (``FiniteGuard``), a signal (``StopRequest``)."""
+"""What stops a run cleanly: a NaN / inf on the device (``FiniteGuard``); a signal is
+``spread.signals.StopRequest`` (recording demos uses it too, without torch)."""
 
 from __future__ import annotations
 
 import math
-import signal
-import sys
-import threading
 from collections.abc import Callable
 
 import torch
@@ -63,39 +61,3 @@ class FiniteGuard:
                 raise NonFiniteLossError(f"loss term {name!r} is {value} {where(step)}")
         losses = ", ".join(f"{name} {value:.4g}" for name, value in zip(self.names, values))
         raise NonFiniteLossError(f"the gradient norm is {values[-1]} {where(step)}; loss terms {losses}")
-
-
-class StopRequest:
-    """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once.
-
-    Installed only in the main thread (signal handlers cannot be set elsewhere); the previous
-    handlers come back on exit.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self):
-        self.signum: int | None = None
-        self._previous: dict = {}
-
-    def __enter__(self) -> StopRequest:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous = {}
-
-    def _handle(self, signum, frame) -> None:
-        if self.signum is not None:  # asked twice: stop now (what was written last stays intact)
-            self.__exit__()
-            raise KeyboardInterrupt
-        self.signum = signum
-        print(
-            f"{signal.Signals(signum).name}: stopping at the next step boundary after a checkpoint; "
-            "send it again to stop at once",
-            file=sys.stderr,
-            flush=True,
-        )

@@ -40,6 +40,7 @@ from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.files import sha256_file
 from spread.results import RESULTS_FILE, new_results, write_results
+from spread.signals import StopRequest
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
 from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
@@ -49,12 +50,7 @@ from spread.training.first_stage import (
     FirstStageWarning,
     first_stage_key,
 )
-from spread.training.guards import (
-    FiniteGuard,
-    StopAtStep,
-    StopRequest,
-    TrainingInterrupted,
-)
+from spread.training.guards import FiniteGuard, StopAtStep, TrainingInterrupted
 from spread.training.run_folder import prepare_run_folder
 from spread.training.run_lock import RunLock
 from spread.training.run_logging import RunLogger
