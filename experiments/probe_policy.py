@@ -5,7 +5,7 @@
     python experiments/probe_policy.py RUN_DIR STAGE --reproduce
     python experiments/probe_policy.py RUN_DIR STAGE --bn-draws 4
     python experiments/probe_policy.py RUN_DIR STAGE --instruction-sensitivity
-    python experiments/probe_policy.py RUN_DIR STAGE --open-loop
+    python experiments/probe_policy.py RUN_DIR STAGE --open-loop [--checkpoint]
 
 Default: every task learnt up to STAGE is evaluated with ``--seeds`` evaluation seeds, on the same
 init states as the success matrix, and the mean is printed. A success-matrix entry is one such
@@ -68,6 +68,8 @@ evaluation samples it). Demos the run trained on (the file's first ``data.n_demo
 further ones in the file are reported apart. A policy that fails closed-loop but fits here has a
 rollout problem (compounding error, a state the demos never visit); one that does not fit here is
 under-trained or too small for the inputs. docs/libero.md has what it measured on LIBERO-OBJECT.
+``--checkpoint`` (any mode) probes the run's newest checkpoint instead of STAGE's saved policy:
+a run still in its stage, between its evaluations.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ from spread.algos import build_method
 from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner
 from spread.evaluation.policy_runner import evaluate_seeded
-from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
+from spread.training.checkpoint import CheckpointStore, load_policy, saved_policy_stages, stage_policy_dir
 from spread.training.seeding import eval_init_ids, matrix_eval_seed, selection_eval_seed
 from spread.training.trainer import Trainer, load_run_config, task_embeddings
 
@@ -112,12 +114,22 @@ def main() -> None:
     mode.add_argument(
         "--teacher-floor", type=int, default=0, metavar="N", help="distillation terms at identical weights"
     )
+    parser.add_argument(
+        "--checkpoint",
+        action="store_true",
+        help="the run's newest checkpoint (e.g. mid-stage, between evaluations) instead of the policy "
+        "saved after STAGE; STAGE still says which tasks it has learnt",
+    )
     args = parser.parse_args()
     results_path = args.run_dir / "results.json"
     if not results_path.is_file():
         parser.error(f"{results_path} does not exist: RUN_DIR must be a run folder")
     results = json.loads(results_path.read_text())
-    policy_dir = stage_policy_dir(args.run_dir, args.stage)
+    policy_dir = (
+        newest_checkpoint(args.run_dir) if args.checkpoint else stage_policy_dir(args.run_dir, args.stage)
+    )
+    if args.checkpoint and policy_dir is None:
+        parser.error(f"{args.run_dir} has no checkpoint (checkpoints/latest.json)")
     if args.stage < 0 or not policy_dir.is_dir():
         listed = ", ".join(f"stage_{k}" for k in saved_policy_stages(args.run_dir)) or "none"
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
@@ -372,6 +384,13 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
 
 
 @torch.no_grad()
+def newest_checkpoint(run_dir: Path) -> Path | None:
+    """The folder of a run's newest checkpoint, which holds a policy as a stage's does."""
+    store = CheckpointStore(run_dir / "checkpoints")
+    number = store.latest_number()
+    return None if number is None else store.root / f"ckpt_{number:06d}"
+
+
 def open_loop(
     run_dir: Path, stage: int, results: dict, cfg, bench, policy, embeddings, learnt: list[int]
 ) -> None:

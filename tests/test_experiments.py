@@ -233,6 +233,31 @@ def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would
         assert torch.equal(truth[t], dataset.frames["actions"][t])
 
 
+def test_probe_policy_checkpoint_probes_the_newest_checkpoint_s_policy(grid, tmp_path):
+    from spread.training.checkpoint import CheckpointStore, load_policy, save_policy
+
+    def rows(*flags):
+        return [
+            line for line in probe(run_dir, "--open-loop", *flags).splitlines() if line.startswith("task ")
+        ]
+
+    run_dir, _ = copy_run(grid, "er", tmp_path)
+    store = CheckpointStore(run_dir / "checkpoints")
+    newest = store.root / f"ckpt_{store.latest_number():06d}"
+    saved = rows()  # the policy saved after stage 1
+    for stage, same in ((1, True), (0, False)):  # the newest checkpoint made to hold that stage's policy
+        save_policy(newest, load_policy(run_dir / "policies" / f"stage_{stage}"))
+        assert (rows("--checkpoint") == saved) is same, stage
+    shutil.rmtree(store.root)
+    script = str(EXPERIMENTS / "probe_policy.py")
+    result = subprocess.run(
+        [sys.executable, script, str(run_dir), "1", "--open-loop", "--checkpoint"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and "has no checkpoint" in result.stderr
+
+
 def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_tasks_to_come(grid):
     run_dir = grid / "tabletop_object" / "spread" / "default" / "seed0"
     script = str(EXPERIMENTS / "probe_policy.py")
