@@ -14,7 +14,7 @@ from spread.algos import build_method
 from spread.data.hdf5 import read_task_demos
 from spread.training import resolve_config, run_training
 from spread.training.first_stage import FirstStageWarning
-from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable
+from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable, differing_keys
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def _differs_from_golden(results: dict, case: str, shared: bool = True) -> list[
     assert got.pop("first_stage_shared", False) is shared, "the first stage was not loaded / trained as meant"
     golden = json.loads((GOLDEN / f"{case}.json").read_text())
     # the config is the run's own (the golden one predates keys added since), everything else must match
-    return sorted(k for k in set(golden) | set(got) if k != "config" and golden.get(k) != got.get(k))
+    return differing_keys(golden, got)
 
 
 @pytest.mark.parametrize(
