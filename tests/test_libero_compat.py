@@ -79,11 +79,12 @@ def assert_matches(ours: dict, theirs: dict) -> None:
     for key in theirs:
         assert ours[key].shape == theirs[key].shape, key
     diffs = max_diffs(ours, theirs)
-    assert diffs["tokens"] < 1e-6, diffs
-    assert diffs["temporal"] < 1e-5, diffs
-    assert diffs["means"] < 1e-5 and diffs["stds"] < 1e-5 and diffs["logits"] < 1e-5, diffs
+    # float32 through a ResNet and a transformer: the fixture's machine and this one round apart by
+    # up to ~2e-5 (AVX2 against AVX-512 kernels); a wrong map moves these by 1e-2 and more
+    assert diffs["tokens"] < 1e-4 and diffs["temporal"] < 1e-4, diffs
+    assert diffs["means"] < 1e-4 and diffs["stds"] < 1e-4 and diffs["logits"] < 1e-4, diffs
     rel = ((ours["log_probs"] - theirs["log_probs"]).abs() / theirs["log_probs"].abs().clamp_min(1)).max()
-    assert rel < 1e-4, (rel, diffs)
+    assert rel < 1e-3, (rel, diffs)
 
 
 def test_fixture_is_small_and_records_its_origin(fixture):
