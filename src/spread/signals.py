@@ -11,6 +11,18 @@ import sys
 import threading
 
 
+class StoppedBySignal(Exception):
+    """A run or a recording stopped on SIGINT / SIGTERM at a safe point; the same command resumes."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
+
+    def __reduce__(self):  # crosses from a worker process intact
+        return (type(self), (str(self), self.signum))
+
+
 class StopRequest:
     """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once.
 

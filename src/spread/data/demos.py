@@ -40,7 +40,7 @@ import numpy as np
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
 from spread.files import waiting_lock
-from spread.signals import StopRequest
+from spread.signals import StoppedBySignal, StopRequest
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
 MIN_SUCCESS_RATE = 0.5
@@ -55,16 +55,8 @@ class RecordingError(RuntimeError):
     """Recording one task's demos failed in a worker process; names the task and the cause."""
 
 
-class RecordingStopped(Exception):
+class RecordingStopped(StoppedBySignal):
     """SIGINT / SIGTERM stopped a recording between demos; the partial file resumes."""
-
-    def __init__(self, message: str, signum: int):
-        super().__init__(message)
-        self.signum = signum
-        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
-
-    def __reduce__(self):  # crosses from a worker process intact
-        return (type(self), (str(self), self.signum))
 
 
 # armed (its handlers installed) by `spread record` and in its worker processes only: a library

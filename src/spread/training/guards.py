@@ -8,17 +8,15 @@ from collections.abc import Callable
 
 import torch
 
+from spread.signals import StoppedBySignal
+
 
 class NonFiniteLossError(FloatingPointError):
     """A loss term or the gradient became NaN or inf; the message names the step, stage, task and term."""
 
 
-class TrainingInterrupted(Exception):
+class TrainingInterrupted(StoppedBySignal):
     """SIGINT or SIGTERM stopped the run at a step boundary, after a checkpoint the same command resumes."""
-
-    def __init__(self, message: str, signum: int):
-        super().__init__(message)
-        self.exit_status = 128 + signum  # the shell's convention for a process ended by a signal
 
 
 class StopAtStep(Exception):
