@@ -383,12 +383,11 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
                 print(f"task {own} | task {other} | {changes} | {shifts[other] / count:.3f}", flush=True)
 
 
-@torch.no_grad()
 def newest_checkpoint(run_dir: Path) -> Path | None:
     """The folder of a run's newest checkpoint, which holds a policy as a stage's does."""
     store = CheckpointStore(run_dir / "checkpoints")
     number = store.latest_number()
-    return None if number is None else store.root / f"ckpt_{number:06d}"
+    return None if number is None else store.folder(number)
 
 
 def open_loop(

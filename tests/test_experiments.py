@@ -243,7 +243,7 @@ def test_probe_policy_checkpoint_probes_the_newest_checkpoint_s_policy(grid, tmp
 
     run_dir, _ = copy_run(grid, "er", tmp_path)
     store = CheckpointStore(run_dir / "checkpoints")
-    newest = store.root / f"ckpt_{store.latest_number():06d}"
+    newest = store.folder(store.latest_number())
     saved = rows()  # the policy saved after stage 1
     for stage, same in ((1, True), (0, False)):  # the newest checkpoint made to hold that stage's policy
         save_policy(newest, load_policy(run_dir / "policies" / f"stage_{stage}"))

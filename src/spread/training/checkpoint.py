@@ -196,7 +196,7 @@ class CheckpointStore:
             except CheckpointError:  # a corrupt pointer: count on from the folders
                 latest = max(self.folder_numbers(), default=None)
         number = 0 if latest is None else latest + 1
-        folder = self.root / f"ckpt_{number:06d}"
+        folder = self.folder(number)
         if folder.exists():  # left by a kill before its pointer moved, or did not load: rewrite it
             shutil.rmtree(folder)
         # the checksums of the bytes written, not of a second read (which would re-read the checkpoint)
@@ -209,8 +209,12 @@ class CheckpointStore:
         self._loaded = None
         for old in self.folder_numbers():
             if old <= number - self.keep:
-                shutil.rmtree(self.root / f"ckpt_{old:06d}", ignore_errors=True)
+                shutil.rmtree(self.folder(old), ignore_errors=True)
         return folder
+
+    def folder(self, number: int) -> Path:
+        """Where checkpoint ``number`` lives (whether or not it exists)."""
+        return self.root / f"ckpt_{number:06d}"
 
     def folder_numbers(self) -> list[int]:
         """The numbers of the checkpoint folders present, complete or not, in increasing order."""
@@ -244,9 +248,9 @@ class CheckpointStore:
         # folders after the pointer's were never completed; the pointer's and earlier ones were
         candidates = [n for n in self.folder_numbers() if number is None or n <= number]
         if number is not None and number not in candidates:
-            problems.append(f"{self.root / f'ckpt_{number:06d}'}: checkpoint folder is missing")
+            problems.append(f"{self.folder(number)}: checkpoint folder is missing")
         for n in reversed(candidates):
-            folder = self.root / f"ckpt_{n:06d}"
+            folder = self.folder(n)
             try:
                 _verify_checksums(folder)
                 loaded = load_policy_state(folder), load_tree(folder / "training_state.safetensors")
