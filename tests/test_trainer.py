@@ -56,7 +56,7 @@ def check_schema(results: dict, n_tasks: int) -> None:
     assert len(results["metrics"]["per_task"]["auc"]) == n_tasks
     assert [t["index"] for t in results["tasks"]] == results["task_order"]
     assert all(t["language"] for t in results["tasks"])
-    assert {"torch", "spread", "mujoco"} <= set(results["versions"])
+    assert {"torch", "spread", "mujoco", "cpu"} <= set(results["versions"])
     assert {"train_s", "eval_s", "data_wait_s", "steps"} <= set(results["timings"])
 
 
