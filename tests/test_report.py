@@ -409,7 +409,8 @@ def test_videos_need_saved_policies_and_say_so(runs_root: Path, tmp_path: Path) 
     report = build_report(
         [runs_root], tmp_path / "r", figures=False, videos=True, default_config=default_config
     )
-    assert report.notes and all("videos not available" in note for note in report.notes)
+    video_notes = [note for note in report.notes if "video" in note]
+    assert video_notes and all("videos not available" in note for note in video_notes)
     assert "no saved final policy" in report.index.read_text()
 
 
@@ -473,3 +474,33 @@ def test_write_results_refuses_what_it_could_not_read_back_and_keeps_the_file(tm
     with pytest.raises(ResultsError, match=r"success_matrix\[1\]\[0\]"):
         write_results(path, bad)
     assert json.loads(path.read_text()) == good  # the file on disk is the last good one
+
+
+def _with_first_stage(results: dict, c00: float, curve0: list[float]) -> dict:
+    """``results`` with task 0's stage-0 score and curve replaced (metrics recomputed to match)."""
+    results = copy.deepcopy(results)
+    results["success_matrix"][0][0] = c00
+    results["curves"][0] = list(curve0)
+    matrix = np.array([[np.nan if v is None else v for v in row] for row in results["success_matrix"]])
+    results["metrics"] = reference_metrics(matrix, results["curves"])
+    return results
+
+
+def test_report_says_when_runs_that_share_a_first_stage_start_from_different_ones(tmp_path: Path) -> None:
+    er = synthetic_results("er", 0)
+    stage0 = (er["success_matrix"][0][0], er["curves"][0])
+    alike = [er, _with_first_stage(synthetic_results("spread", 0), *stage0)]
+    alike.append(synthetic_results("er", 1))  # another seed: another first stage, rightly
+    alike.append(synthetic_results("multitask", 0))  # learns every task at once: no plain first stage
+    for results in alike:
+        write_run(tmp_path / "alike", results)
+    assert build_report([tmp_path / "alike"], tmp_path / "report_alike", figures=False).notes == []
+
+    other = _with_first_stage(synthetic_results("spread", 0), 0.55, [0.0, 0.3, 0.55])
+    for results in (er, other, _with_first_stage(synthetic_results("sequential", 0), *stage0)):
+        write_run(tmp_path / "differ", results)
+    notes = build_report([tmp_path / "differ"], tmp_path / "report_differ", figures=False).notes
+    assert len(notes) == 1
+    assert "tabletop_object, seed 0" in notes[0] and "2 different ones" in notes[0]
+    assert f"er, sequential (c_00 {stage0[0]:g}" in notes[0] and "spread (c_00 0.55" in notes[0]
+    assert "## Notes" in (tmp_path / "report_differ" / "report.md").read_text()

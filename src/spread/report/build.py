@@ -10,6 +10,7 @@ from pathlib import Path
 
 from spread.report.aggregate import ReportGroup, group_runs
 from spread.report.figures import group_figures
+from spread.report.first_stages import first_stage_notes
 from spread.report.runs import LoadedRuns, load_runs
 from spread.report.tables import Table, ablation_tables, main_table, to_latex, to_markdown
 from spread.results import ResultsError
@@ -69,6 +70,7 @@ def build_report(
         outputs.append(output)
 
     report = Report(out_dir=out_dir, groups=outputs, skipped=loaded.skipped, index=out_dir / "report.md")
+    report.notes += first_stage_notes(loaded.runs)
     if videos:
         from spread.report.videos import write_videos
 

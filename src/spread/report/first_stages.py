@@ -1,0 +1,72 @@
+"""Runs that should share a first stage but do not: a note in the report, not a silent comparison.
+
+Methods whose first stage is plain behaviour cloning learn it bit for bit alike for one config and
+seed on one kind of CPU (docs/training.md, "One first stage"). Runs gathered from machines with
+other CPU kernels, or from other code, start from other first-stage policies; the report says so,
+because their comparison then carries that variation too, like another seed.
+"""
+
+from __future__ import annotations
+
+import json
+
+from spread.results import RunResult
+
+_NOT_TRAINING = ("algo", "log")  # config sections that do not change what the first stage learns
+
+
+def _shares_first_stage(run: RunResult) -> bool:
+    from spread.algos import build_method
+    from spread.training.config import ConfigError, from_dict
+
+    try:
+        algo = from_dict({"algo": {**run.config.get("algo", {}), "name": run.algo}}).algo
+        return build_method(algo).shares_first_stage
+    except (ConfigError, TypeError):  # a config of other code: nothing to compare it with
+        return False
+
+
+def _training_config(run: RunResult) -> dict:
+    """The config sections that decide the first stage, with today's defaults for keys added since."""
+    from spread.training.config import ConfigError, from_dict
+
+    training = {k: v for k, v in run.config.items() if k not in _NOT_TRAINING}
+    try:
+        full = from_dict(training).to_dict()
+    except (ConfigError, TypeError):  # a config of other code: compared as written
+        return training
+    return {k: v for k, v in full.items() if k not in _NOT_TRAINING}
+
+
+def _first_stage(run: RunResult) -> tuple:
+    return run.success_matrix[0][0], tuple(run.curves[0])
+
+
+def first_stage_notes(runs: list[RunResult]) -> list[str]:
+    """One line for each config and seed whose first-stage-sharing runs disagree on the first stage."""
+    together: dict[str, list[RunResult]] = {}
+    for run in runs:
+        if run.curves and run.curves[0] and run.success_matrix and _shares_first_stage(run):
+            training = _training_config(run)
+            key = json.dumps([run.benchmark, run.seed, run.preset, training], sort_keys=True, default=str)
+            together.setdefault(key, []).append(run)
+    notes = []
+    for members in together.values():
+        kinds: dict[tuple, list[RunResult]] = {}
+        for run in members:
+            kinds.setdefault(_first_stage(run), []).append(run)
+        if len(kinds) < 2:
+            continue
+        parts = []
+        for (c00, curve), same in kinds.items():
+            names = ", ".join(sorted({r.algo for r in same}))
+            cpus = sorted({str(r.raw.get("versions", {}).get("cpu", "not recorded")) for r in same})
+            curve_text = " / ".join(f"{c:g}" for c in curve)
+            parts.append(f"{names} (c_00 {c00:g}, stage-0 curve {curve_text}, CPU {', '.join(cpus)})")
+        run = members[0]
+        notes.append(
+            f"{run.benchmark}, seed {run.seed}, preset {run.preset}: runs that learn the same first "
+            f"stage start from {len(kinds)} different ones: {'; '.join(parts)}. They ran on other "
+            "kinds of CPU or other code, so comparing them also compares their first stages."
+        )
+    return notes
