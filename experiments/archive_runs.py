@@ -9,19 +9,31 @@ under DEST, without checkpoints or policies: ``spread report DEST`` then rebuild
 figure but the videos, and a copy of DEST put back under a runs folder lets ``spread sweep`` skip
 those runs. Paths under RUNS (the demo cache, say) are written relative to RUNS, so the archive
 names no folder of the machine that ran the grid; any other absolute path stops the copy, with
-its key named. Running runs are listed and left out.
+its key named. Running runs are listed and left out, unless ``--running``: then they are archived
+too, with their newest checkpoint (``checkpoints/latest.json`` and the folder it names, ~1 MB for
+``libero-cpu``), so a run longer than a machine's lease goes on elsewhere.
+
+    python experiments/archive_runs.py --restore runs/libero24 docs/results/libero24
+
+puts an archive back under RUNS on a fresh machine: complete runs as they are (a sweep skips them),
+running runs as their checkpoint alone (the trainer takes the results so far from it, and the
+sweep resumes the run there). Nothing already under RUNS is touched: a run there is newer.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 from spread.results import RESULTS_FILE
 from spread.sweep import REQUEST_FILE
+from spread.training.checkpoint import CheckpointError, CheckpointStore
+
+CHECKPOINTS = "checkpoints"
 
 
 class ArchiveError(ValueError):
@@ -48,8 +60,24 @@ def read_json(path: Path) -> Any:
         raise ArchiveError(f"{path}: not JSON ({error})") from None
 
 
-def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
-    """Archive every complete run under ``runs`` into ``dest``; returns (archived, left out)."""
+def newest_checkpoint(run_dir: Path) -> list[Path]:
+    """``checkpoints/latest.json`` and the files of the folder it names (a run that has none: [])."""
+    store = CheckpointStore(run_dir / CHECKPOINTS)
+    try:
+        number = store.latest_number()
+    except CheckpointError as error:
+        raise ArchiveError(str(error)) from None
+    if number is None:
+        return []
+    folder = store.folder(number)
+    if not folder.is_dir():
+        raise ArchiveError(f"{folder}: the checkpoint that {store.root / 'latest.json'} names is missing")
+    return [store.root / "latest.json", *sorted(p for p in folder.iterdir() if p.is_file())]
+
+
+def archive(runs: Path, dest: Path, running: bool = False) -> tuple[list[Path], list[Path]]:
+    """Archive every complete run under ``runs`` into ``dest`` (and, if ``running``, every running
+    one with its newest checkpoint); returns (archived, left out)."""
     runs, inside = runs.resolve(), dest.resolve()
     archived, left_out = [], []
     for results_path in sorted(runs.rglob(RESULTS_FILE)):
@@ -57,9 +85,11 @@ def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
         if run_dir.is_relative_to(inside):  # an archive kept inside the grid's folder
             continue
         results = read_json(results_path)
-        if results.get("status") != "complete":
+        status = results.get("status")
+        if status != "complete" and not (running and status == "running"):
             left_out.append(run_dir)
             continue
+        checkpoint = newest_checkpoint(run_dir) if status == "running" else []
         target = dest / run_dir.relative_to(runs)
         files = {RESULTS_FILE: relative_paths(results, runs, results_path)}
         request_path = run_dir / REQUEST_FILE
@@ -70,26 +100,63 @@ def archive(runs: Path, dest: Path) -> tuple[list[Path], list[Path]]:
         target.mkdir(parents=True, exist_ok=True)
         for name, content in files.items():  # everything checked before anything is written
             (target / name).write_text(json.dumps(content, indent=1) + "\n")
+        shutil.rmtree(target / CHECKPOINTS, ignore_errors=True)  # an older one, or the run is done
+        for path in checkpoint:
+            copy = target / path.relative_to(run_dir)
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, copy)
         archived.append(run_dir)
     return archived, left_out
+
+
+def restore(dest: Path, runs: Path) -> list[Path]:
+    """Put the archive ``dest`` back under ``runs``; returns the run folders written there."""
+    restored = []
+    for results_path in sorted(dest.rglob(RESULTS_FILE)):
+        source = results_path.parent
+        target = runs / source.relative_to(dest)
+        if target.exists():
+            continue
+        if read_json(results_path).get("status") == "complete":
+            shutil.copytree(source, target)
+        elif (source / CHECKPOINTS).is_dir():  # the results so far are in the checkpoint
+            shutil.copytree(source / CHECKPOINTS, target / CHECKPOINTS)
+            if (source / REQUEST_FILE).is_file():
+                shutil.copyfile(source / REQUEST_FILE, target / REQUEST_FILE)
+        else:
+            continue
+        restored.append(target)
+    return restored
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", type=Path, help="a folder of run folders (a sweep's --out)")
     parser.add_argument("dest", type=Path, help="where the archive goes (created)")
+    parser.add_argument("--running", action="store_true", help="archive running runs with their checkpoint")
+    parser.add_argument("--restore", action="store_true", help="copy the archive DEST back into RUNS")
     args = parser.parse_args(argv)
+    if args.restore:
+        if not args.dest.is_dir():
+            return 0  # nothing archived yet
+        try:
+            restored = restore(args.dest, args.runs)
+        except ArchiveError as error:
+            print(f"archive_runs: {error}", file=sys.stderr)
+            return 1
+        print(f"restored {len(restored)} runs from {args.dest} into {args.runs}")
+        return 0
     if not args.runs.is_dir():
         print(f"archive_runs: {args.runs} is not a folder", file=sys.stderr)
         return 2
     try:
-        archived, left_out = archive(args.runs, args.dest)
+        archived, left_out = archive(args.runs, args.dest, running=args.running)
     except ArchiveError as error:
         print(f"archive_runs: {error}", file=sys.stderr)
         return 1
     for run_dir in left_out:
         print(f"left out (still running): {run_dir.relative_to(args.runs.resolve())}")
-    print(f"archived {len(archived)} complete runs into {args.dest}")
+    print(f"archived {len(archived)} {'' if args.running else 'complete '}runs into {args.dest}")
     return 0
 
 

@@ -24,7 +24,7 @@ HERE="$(cd "$(dirname "$0")" && pwd)"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 
 mkdir -p "$OUT" "$ARCHIVE"
-[ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"   # a fresh machine: skip what is archived
+python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: skip what is archived, resume what was running
 
 # one run at a time with the whole machine, Sequential first: it trains the first stage that SPREAD
 # then loads (spread/training/first_stage.py); each run is archived as soon as it finishes, and all

@@ -20,7 +20,7 @@ SUM_1E4="$REPLAY algo.lambda_image=0.0001 algo.lambda_text=0.0001 algo.lambda_ex
 NO_FEATURES="$REPLAY algo.lambda_image=0 algo.lambda_text=0 algo.lambda_extra=0"
 
 mkdir -p "$OUT" "$ARCHIVE"
-[ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"
+python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: skip what is archived, resume what was running
 
 # shellcheck source=experiments/sweep_workers.sh
 source "$HERE/sweep_workers.sh"

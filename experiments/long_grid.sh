@@ -23,7 +23,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 SUITES=(tabletop_spatial tabletop_object tabletop_goal)
 
 mkdir -p "$OUT" "$ARCHIVE"
-[ -n "$(ls -A "$ARCHIVE")" ] && cp -rn "$ARCHIVE/." "$OUT/"   # a fresh machine: skip what is archived
+python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: skip what is archived, resume what was running
 
 common=(--benchmarks "${SUITES[@]}" --seeds "${SEEDS[@]}" --preset long --out "$OUT"
         --override device.num_threads=1 --backend sequential --no-report)

@@ -478,7 +478,8 @@ def test_archive_runs_names_a_corrupt_evaluation_and_writes_nothing(grid, tmp_pa
 def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     """experiments/libero_cpu.sh end to end on the embedded benchmark's smoke preset (its LIBERO
     run is hours): both runs, each final policy on held-out and official init states, an archive
-    without this machine's paths; the same command again does nothing new."""
+    without this machine's paths; the same command again, here or on a fresh machine, does
+    nothing new."""
     env = {
         **os.environ,
         "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
@@ -506,3 +507,7 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     assert again.returncode == 0  # one sweep per method, each run archived as it finished
     assert (again.stdout + again.stderr).count("1 skipped (already complete)") == 2
     assert "init states): success" not in again.stdout  # every evaluation archived: none runs again
+    shutil.rmtree(runs)  # a fresh machine: the archive alone says what is done
+    fresh = subprocess.run(command, capture_output=True, text=True, env=env)
+    assert fresh.returncode == 0 and "restored 2 runs" in fresh.stdout
+    assert (fresh.stdout + fresh.stderr).count("1 skipped (already complete)") == 2

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -147,3 +148,36 @@ def test_saved_policy_stages_come_in_training_order(tmp_path):
     (tmp_path / "policies" / "stage_notes.txt").write_text("")  # not a stage folder
     (tmp_path / "policies" / "stage_x").mkdir()
     assert saved_policy_stages(tmp_path) == [0, 2, 10]  # by number: a name sort puts 10 before 2
+
+
+def test_a_run_archived_with_its_checkpoint_resumes_on_a_fresh_machine(tmp_path):
+    """archive_runs --running, the runs folder lost, --restore, the same command: the same results."""
+    from test_experiments import load_script
+
+    archive_runs = load_script("archive_runs")
+    runs, dest = tmp_path / "runs", tmp_path / "archive"
+    demo_dir, run_dir = runs / "demos", runs / "tabletop_object" / ALGO / "default" / "seed0"
+    straight = subprocess.run(train_command(tmp_path / "straight", demo_dir), env=run_env(), text=True,
+                              capture_output=True)  # fmt: skip
+    assert straight.returncode == 0, straight.stderr
+    assert run_until_killed(train_command(run_dir, demo_dir), run_dir, at_checkpoint=6)  # in stage 1
+    assert archive_runs.archive(runs, dest) == ([], [run_dir.resolve()])  # running: left out
+    archived, _ = archive_runs.archive(runs, dest, running=True)
+    assert archived == [run_dir.resolve()]
+    kept = dest / run_dir.relative_to(runs)
+    assert json.loads((kept / "results.json").read_text())["status"] == "running"
+    pointer = json.loads((kept / "checkpoints" / "latest.json").read_text())
+    assert [p.name for p in (kept / "checkpoints").iterdir() if p.is_dir()] == [pointer["folder"]]
+
+    shutil.rmtree(runs)  # a fresh machine: the demos are recorded again, the run comes from the archive
+    assert archive_runs.restore(dest, runs) == [run_dir]
+    assert not (run_dir / "results.json").exists()  # the results so far come from the checkpoint
+    assert archive_runs.restore(dest, runs) == []  # never over what is there
+    resumed = subprocess.run(train_command(run_dir, demo_dir), env=run_env(), capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    a = json.loads((tmp_path / "straight" / "results.json").read_text())
+    b = json.loads((run_dir / "results.json").read_text())
+    assert b["status"] == "complete" and b["timings"]["resumed"] == 1
+    assert comparable(a) == comparable(b)
+    archive_runs.archive(runs, dest)  # complete now: archived without its checkpoint
+    assert not (kept / "checkpoints").exists()
