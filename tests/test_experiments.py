@@ -511,3 +511,18 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     fresh = subprocess.run(command, capture_output=True, text=True, env=env)
     assert fresh.returncode == 0 and "restored 2 runs" in fresh.stdout
     assert (fresh.stdout + fresh.stderr).count("1 skipped (already complete)") == 2
+
+
+def test_archive_runs_running_names_a_corrupt_checkpoint_pointer(grid, tmp_path):
+    runs = tmp_path / "runs"
+    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    results = json.loads((run_dir / "results.json").read_text())
+    results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos")
+    (run_dir / "results.json").write_text(json.dumps({**results, "status": "running"}))
+    (run_dir / "checkpoints" / "latest.json").write_text('{"folder": "ckpt_0000')  # a cut-off write
+    script = str(EXPERIMENTS / "archive_runs.py")
+    command = [sys.executable, script, str(runs), str(tmp_path / "a"), "--running"]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1 and "latest.json: corrupt checkpoint pointer" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "a").exists()
