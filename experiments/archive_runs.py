@@ -13,6 +13,10 @@ its key named. Running runs are listed and left out, unless ``--running``: then 
 too, with their newest checkpoint (``checkpoints/latest.json`` and the folder it names, ~1 MB for
 ``libero-cpu``), so a run longer than a machine's lease goes on elsewhere.
 
+With ``--policies`` each archived run also keeps its ``config.json`` and the policy of its last
+stage (``policies/stage_<k>``, ~1 MB for ``libero-cpu``), so that ``spread eval`` can evaluate it
+on another machine.
+
     python experiments/archive_runs.py --restore runs/libero24 docs/results/libero24
 
 puts an archive back under RUNS on a fresh machine: complete runs as they are (a sweep skips them),
@@ -31,7 +35,7 @@ from typing import Any
 
 from spread.results import RESULTS_FILE
 from spread.sweep import REQUEST_FILE
-from spread.training.checkpoint import CheckpointError, CheckpointStore
+from spread.training.checkpoint import CheckpointError, CheckpointStore, saved_policy_stages, stage_policy_dir
 
 CHECKPOINTS = "checkpoints"
 
@@ -75,9 +79,20 @@ def newest_checkpoint(run_dir: Path) -> list[Path]:
     return [store.root / "latest.json", *sorted(p for p in folder.iterdir() if p.is_file())]
 
 
-def archive(runs: Path, dest: Path, running: bool = False) -> tuple[list[Path], list[Path]]:
+def last_policy(run_dir: Path) -> list[Path]:
+    """The files of the run's last saved stage policy (none saved: [])."""
+    stages = saved_policy_stages(run_dir)
+    if not stages:
+        return []
+    return sorted(p for p in stage_policy_dir(run_dir, stages[-1]).iterdir() if p.is_file())
+
+
+def archive(
+    runs: Path, dest: Path, running: bool = False, policies: bool = False
+) -> tuple[list[Path], list[Path]]:
     """Archive every complete run under ``runs`` into ``dest`` (and, if ``running``, every running
-    one with its newest checkpoint); returns (archived, left out)."""
+    one with its newest checkpoint; if ``policies``, each one's config.json and last stage policy);
+    returns (archived, left out)."""
     runs, inside = runs.resolve(), dest.resolve()
     archived, left_out = [], []
     for results_path in sorted(runs.rglob(RESULTS_FILE)):
@@ -89,7 +104,7 @@ def archive(runs: Path, dest: Path, running: bool = False) -> tuple[list[Path], 
         if status != "complete" and not (running and status == "running"):
             left_out.append(run_dir)
             continue
-        checkpoint = newest_checkpoint(run_dir) if status == "running" else []
+        binaries = newest_checkpoint(run_dir) if status == "running" else []
         target = dest / run_dir.relative_to(runs)
         files = {RESULTS_FILE: relative_paths(results, runs, results_path)}
         request_path = run_dir / REQUEST_FILE
@@ -97,11 +112,15 @@ def archive(runs: Path, dest: Path, running: bool = False) -> tuple[list[Path], 
             files[REQUEST_FILE] = relative_paths(read_json(request_path), runs, request_path)
         for path in sorted(run_dir.glob("eval/*/eval.json")):  # `spread eval RUN --out RUN/eval/X`
             files[f"eval_{path.parent.name}.json"] = relative_paths(read_json(path), runs, path)
+        if policies and (run_dir / "config.json").is_file():
+            config_path = run_dir / "config.json"
+            files["config.json"] = relative_paths(read_json(config_path), runs, config_path)
+            binaries += last_policy(run_dir)
         target.mkdir(parents=True, exist_ok=True)
         for name, content in files.items():  # everything checked before anything is written
             (target / name).write_text(json.dumps(content, indent=1) + "\n")
         shutil.rmtree(target / CHECKPOINTS, ignore_errors=True)  # an older one, or the run is done
-        for path in checkpoint:
+        for path in binaries:
             copy = target / path.relative_to(run_dir)
             copy.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(path, copy)
@@ -134,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", type=Path, help="a folder of run folders (a sweep's --out)")
     parser.add_argument("dest", type=Path, help="where the archive goes (created)")
     parser.add_argument("--running", action="store_true", help="archive running runs with their checkpoint")
+    parser.add_argument("--policies", action="store_true", help="keep each run's last stage policy")
     parser.add_argument("--restore", action="store_true", help="copy the archive DEST back into RUNS")
     args = parser.parse_args(argv)
     if args.restore:
@@ -150,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"archive_runs: {args.runs} is not a folder", file=sys.stderr)
         return 2
     try:
-        archived, left_out = archive(args.runs, args.dest, running=args.running)
+        archived, left_out = archive(args.runs, args.dest, running=args.running, policies=args.policies)
     except ArchiveError as error:
         print(f"archive_runs: {error}", file=sys.stderr)
         return 1

@@ -494,8 +494,10 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     for algo in ("sequential", "spread"):
         kept = archive / "tabletop_object" / algo / "default" / "seed0"
         assert sorted(p.name for p in kept.iterdir()) == [
-            "eval_heldout.json", "eval_official.json", "results.json", "sweep_request.json",
+            "config.json", "eval_heldout.json", "eval_official.json", "policies", "results.json",
+            "sweep_request.json",
         ]  # fmt: skip
+        assert (kept / "policies" / "stage_1" / "model.safetensors").is_file()  # smoke: 2 stages
         heldout = json.loads((kept / "eval_heldout.json").read_text())
         official = json.loads((kept / "eval_official.json").read_text())
         assert (heldout["init_states"], official["init_states"]) == ("heldout", "official")

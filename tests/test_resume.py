@@ -152,6 +152,8 @@ def test_saved_policy_stages_come_in_training_order(tmp_path):
 
 def test_a_run_archived_with_its_checkpoint_resumes_on_a_fresh_machine(tmp_path):
     """archive_runs --running, the runs folder lost, --restore, the same command: the same results."""
+    from spread.evaluation.cli import locate_policy
+    from spread.training.trainer import load_run_config
     from test_experiments import load_script
 
     archive_runs = load_script("archive_runs")
@@ -181,3 +183,10 @@ def test_a_run_archived_with_its_checkpoint_resumes_on_a_fresh_machine(tmp_path)
     assert comparable(a) == comparable(b)
     archive_runs.archive(runs, dest)  # complete now: archived without its checkpoint
     assert not (kept / "checkpoints").exists()
+    # with its last policy, `spread eval` finds what it needs on the next machine too
+    archive_runs.archive(runs, dest, policies=True)
+    shutil.rmtree(runs)
+    assert archive_runs.restore(dest, runs) == [run_dir]
+    saved = locate_policy(run_dir)
+    assert saved.stage == 1 and (saved.folder / "model.safetensors").is_file()
+    assert load_run_config(run_dir).algo.name == ALGO
