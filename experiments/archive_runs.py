@@ -68,15 +68,14 @@ def newest_checkpoint(run_dir: Path) -> list[Path]:
     """``checkpoints/latest.json`` and the files of the folder it names (a run that has none: [])."""
     store = CheckpointStore(run_dir / CHECKPOINTS)
     try:
-        number = store.latest_number()
+        folder = store.latest_folder()
     except CheckpointError as error:
         raise ArchiveError(str(error)) from None
-    if number is None:
+    if folder is None:
         return []
-    folder = store.folder(number)
     if not folder.is_dir():
-        raise ArchiveError(f"{folder}: the checkpoint that {store.root / 'latest.json'} names is missing")
-    return [store.root / "latest.json", *sorted(p for p in folder.iterdir() if p.is_file())]
+        raise ArchiveError(f"{folder}: the checkpoint that {store.pointer} names is missing")
+    return [store.pointer, *sorted(p for p in folder.iterdir() if p.is_file())]
 
 
 def last_policy(run_dir: Path) -> list[Path]:

@@ -385,9 +385,7 @@ def instruction_sensitivity(stage: int, results: dict, cfg, policy, embeddings, 
 
 def newest_checkpoint(run_dir: Path) -> Path | None:
     """The folder of a run's newest checkpoint, which holds a policy as a stage's does."""
-    store = CheckpointStore(run_dir / "checkpoints")
-    number = store.latest_number()
-    return None if number is None else store.folder(number)
+    return CheckpointStore(run_dir / "checkpoints").latest_folder()
 
 
 def open_loop(

@@ -27,15 +27,12 @@ def _shares_first_stage(run: RunResult) -> bool:
 
 
 def _training_config(run: RunResult) -> dict:
-    """The config sections that decide the first stage, with today's defaults for keys added since."""
-    from spread.training.config import ConfigError, from_dict
+    """The config sections that decide the first stage, with today's defaults for keys added since
+    (a config of other code: as written)."""
+    from spread.training.run_folder import with_defaults
 
     training = {k: v for k, v in run.config.items() if k not in _NOT_TRAINING}
-    try:
-        full = from_dict(training).to_dict()
-    except (ConfigError, TypeError):  # a config of other code: compared as written
-        return training
-    return {k: v for k, v in full.items() if k not in _NOT_TRAINING}
+    return {k: v for k, v in with_defaults(training).items() if k not in _NOT_TRAINING}
 
 
 def _first_stage(run: RunResult) -> tuple:

@@ -205,16 +205,26 @@ class CheckpointStore:
             folder / "training_state.safetensors", training_state
         )
         atomic_write_json(folder / CHECKSUMS, {name: digests[name] for name in _CHECKED})
-        atomic_write_json(self.root / "latest.json", {"folder": folder.name, "number": number})
+        atomic_write_json(self.pointer, {"folder": folder.name, "number": number})
         self._loaded = None
         for old in self.folder_numbers():
             if old <= number - self.keep:
                 shutil.rmtree(self.folder(old), ignore_errors=True)
         return folder
 
+    @property
+    def pointer(self) -> Path:
+        """``latest.json``: the number of the newest completed checkpoint."""
+        return self.root / "latest.json"
+
     def folder(self, number: int) -> Path:
         """Where checkpoint ``number`` lives (whether or not it exists)."""
         return self.root / f"ckpt_{number:06d}"
+
+    def latest_folder(self) -> Path | None:
+        """The folder the pointer names (None before the first checkpoint); a corrupt pointer raises."""
+        number = self.latest_number()
+        return None if number is None else self.folder(number)
 
     def folder_numbers(self) -> list[int]:
         """The numbers of the checkpoint folders present, complete or not, in increasing order."""
@@ -224,7 +234,7 @@ class CheckpointStore:
         return sorted(int(m.group(1)) for m in matches if m)
 
     def latest_number(self) -> int | None:
-        pointer = self.root / "latest.json"
+        pointer = self.pointer
         if not pointer.is_file():
             return None
         try:
