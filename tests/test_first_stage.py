@@ -5,15 +5,20 @@ by runs that trained every stage themselves.
 """
 
 import json
+import shutil
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import h5py
 import pytest
 
+import spread
 from spread.algos import build_method
 from spread.data.hdf5 import read_task_demos
 from spread.training import resolve_config, run_training
-from spread.training.first_stage import FirstStageWarning
+from spread.training.first_stage import FirstStageWarning, tree_source_digest
 from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable, differing_keys
 
 
@@ -134,3 +139,24 @@ def test_a_run_waits_for_the_first_stage_another_process_is_training(demo_dir, t
     got, want = comparable(results), comparable(reference)
     got.pop("first_stage_shared")
     assert sorted(k for k in set(got) | set(want) if k != "config" and got.get(k) != want.get(k)) == []
+
+
+def test_the_key_ignores_report_code_and_nothing_else(tmp_path):
+    """Editing a report table keeps every cached first stage; editing training code retires them."""
+    package = tmp_path / "spread"
+    shutil.copytree(Path(spread.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+    before = tree_source_digest(package)
+    (package / "report" / "tables.py").write_text("# another table\n", "utf-8")
+    assert tree_source_digest(package) == before
+    with (package / "training" / "step.py").open("a") as f:
+        f.write("\n# another step\n")
+    assert tree_source_digest(package) != before
+
+
+def test_training_never_imports_the_report_code():
+    """What the key leaves out (NOT_TRAINING_CODE) must be code a training run cannot execute."""
+    modules = "spread.training.cli, spread.training.trainer, spread.sweep, spread.algos, spread.evaluation"
+    imports = f"import {modules}"
+    check = f"{imports}; import sys; print(sorted(m for m in sys.modules if m.startswith('spread.report')))"
+    out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -9,12 +9,13 @@ loads that instead of training, and from there runs exactly as if it had trained
 about a fifth of a `long` run.
 
 The key is everything that can change the first stage: the whole config except its ``algo``
-section, the library versions, the source of this package (a snapshot from other code is never
-reused) and the checksums of the first stage's demo files (nor one from other demonstrations). A
-method opts in through ``Method.shares_first_stage``. A run holds the key's lock while it trains
-the stage, so a second run with the same key (a parallel sweep worker) waits for it instead of
-training it too. A snapshot that fails to load is reported in one warning and the
-stage is trained again, which rewrites it.
+section, the library versions, the source of this package that training runs (a snapshot from
+other code is never reused; the report code is left out) and the checksums of the first stage's
+demo files (nor one from other demonstrations). A method opts in through
+``Method.shares_first_stage``. A run holds the key's lock while it trains the stage, so a second
+run with the same key (a parallel sweep worker) waits for it instead of training it too. A
+snapshot that fails to load is reported in one warning and the stage is trained again, which
+rewrites it.
 """
 
 from __future__ import annotations
@@ -38,14 +39,25 @@ class FirstStageWarning(UserWarning):
     pass
 
 
-@functools.cache  # read once per process: a run computes its key before and after its first stage
-def source_digest() -> str:
-    """sha256 over this package's Python source (paths and bytes)."""
-    root = Path(spread.__file__).parent
+# subpackages a training run never imports: editing a report table must not retrain first stages
+NOT_TRAINING_CODE = ("report",)
+
+
+def tree_source_digest(root: Path) -> str:
+    """sha256 over the Python source (paths and bytes) under ``root`` that a training run executes."""
     digest = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
-        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+        relative = path.relative_to(root)
+        if relative.parts[0] in NOT_TRAINING_CODE:
+            continue
+        digest.update(str(relative).encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()
+
+
+@functools.cache  # read once per process: a run computes its key before and after its first stage
+def source_digest() -> str:
+    """The digest of this installed package's training code."""
+    return tree_source_digest(Path(spread.__file__).parent)
 
 
 def first_stage_key(config: dict, versions: dict[str, str], demo_digests: list[str]) -> str:
