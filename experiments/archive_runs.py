@@ -15,13 +15,17 @@ too, with their newest checkpoint (``checkpoints/latest.json`` and the folder it
 
 With ``--policies`` each archived run also keeps its ``config.json`` and the policy of its last
 stage (``policies/stage_<k>``, ~1 MB for ``libero-cpu``), so that ``spread eval`` can evaluate it
-on another machine.
+on another machine. With ``--first-stages`` the archive also keeps the grid's first-stage cache
+(``RUNS/first_stages``, ~1 MB a key for ``long`` and ``libero-cpu``): runs resumed elsewhere from
+the same code then start from the same first stage as those already archived, not from one that
+another kind of CPU trains to other digits (docs/training.md, "One first stage").
 
     python experiments/archive_runs.py --restore runs/libero24 docs/results/libero24
 
 puts an archive back under RUNS on a fresh machine: complete runs as they are (a sweep skips them),
 running runs as their checkpoint alone (the trainer takes the results so far from it, and the
-sweep resumes the run there). Nothing already under RUNS is touched: a run there is newer.
+sweep resumes the run there), and archived first stages into RUNS/first_stages. Nothing already
+under RUNS is touched: a run there is newer.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from spread.results import RESULTS_FILE
-from spread.sweep import REQUEST_FILE
+from spread.sweep import FIRST_STAGE_CACHE, REQUEST_FILE
 from spread.training.checkpoint import CheckpointError, CheckpointStore, saved_policy_stages, stage_policy_dir
 
 CHECKPOINTS = "checkpoints"
@@ -86,14 +90,22 @@ def last_policy(run_dir: Path) -> list[Path]:
     return sorted(p for p in stage_policy_dir(run_dir, stages[-1]).iterdir() if p.is_file())
 
 
+def first_stage_snapshots(cache: Path) -> list[tuple[Path, Path]]:
+    """A first-stage cache's (data, checksum file) pairs; locks and half-written snapshots left out."""
+    pairs = [(meta.with_suffix(".safetensors"), meta) for meta in sorted(cache.glob("*.json"))]
+    return [(data, meta) for data, meta in pairs if data.is_file()]
+
+
 def archive(
-    runs: Path, dest: Path, running: bool = False, policies: bool = False
+    runs: Path, dest: Path, running: bool = False, policies: bool = False, first_stages: bool = False
 ) -> tuple[list[Path], list[Path]]:
     """Archive every complete run under ``runs`` into ``dest`` (and, if ``running``, every running
-    one with its newest checkpoint; if ``policies``, each one's config.json and last stage policy);
-    returns (archived, left out)."""
+    one with its newest checkpoint; if ``policies``, each one's config.json and last stage policy;
+    if ``first_stages``, the first-stage cache); returns (archived, left out)."""
     runs, inside = runs.resolve(), dest.resolve()
     archived, left_out = [], []
+    snapshots = first_stage_snapshots(runs / FIRST_STAGE_CACHE) if first_stages else []
+    checksums = [relative_paths(read_json(meta), runs, meta) for _, meta in snapshots]  # its source run
     for results_path in sorted(runs.rglob(RESULTS_FILE)):
         run_dir = results_path.parent
         if run_dir.is_relative_to(inside):  # an archive kept inside the grid's folder
@@ -124,6 +136,10 @@ def archive(
             copy.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(path, copy)
         archived.append(run_dir)
+    for (data, meta), checksum in zip(snapshots, checksums, strict=True):
+        (dest / FIRST_STAGE_CACHE).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(data, dest / FIRST_STAGE_CACHE / data.name)  # the data before what validates it
+        (dest / FIRST_STAGE_CACHE / meta.name).write_text(json.dumps(checksum, indent=1) + "\n")
     return archived, left_out
 
 
@@ -144,6 +160,12 @@ def restore(dest: Path, runs: Path) -> list[Path]:
         else:
             continue
         restored.append(target)
+    for data, meta in first_stage_snapshots(dest / FIRST_STAGE_CACHE):
+        target = runs / FIRST_STAGE_CACHE
+        if not (target / meta.name).exists():
+            target.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(data, target / data.name)
+            shutil.copyfile(meta, target / meta.name)
     return restored
 
 
@@ -153,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("dest", type=Path, help="where the archive goes (created)")
     parser.add_argument("--running", action="store_true", help="archive running runs with their checkpoint")
     parser.add_argument("--policies", action="store_true", help="keep each run's last stage policy")
+    parser.add_argument("--first-stages", action="store_true", help="keep the grid's first-stage cache")
     parser.add_argument("--restore", action="store_true", help="copy the archive DEST back into RUNS")
     args = parser.parse_args(argv)
     if args.restore:
@@ -169,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"archive_runs: {args.runs} is not a folder", file=sys.stderr)
         return 2
     try:
-        archived, left_out = archive(args.runs, args.dest, running=args.running, policies=args.policies)
+        archived, left_out = archive(
+            args.runs, args.dest, running=args.running, policies=args.policies, first_stages=args.first_stages
+        )
     except ArchiveError as error:
         print(f"archive_runs: {error}", file=sys.stderr)
         return 1

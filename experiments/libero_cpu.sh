@@ -32,7 +32,7 @@ python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: 
 for method in "${METHODS[@]}"; do
   spread sweep --benchmarks "$BENCH" --algos "$method" --seeds 0 --preset "$PRESET" --out "$OUT" \
     --backend sequential --no-report
-  python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --policies > /dev/null  # the final policy: eval anywhere
+  python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --policies --first-stages > /dev/null  # eval anywhere, one first stage
 done
 
 for run in "$OUT/$BENCH"/*/*/seed0; do

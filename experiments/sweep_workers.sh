@@ -1,7 +1,7 @@
 # Sourced by the grid scripts (long_grid.sh, long_ablations.sh): two `spread sweep` workers side by
 # side, the finished runs archived every 5 minutes. Needs OUT, ARCHIVE and HERE set by the caller.
 
-archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" > /dev/null || true; }
+archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --first-stages > /dev/null || true; }
 
 # wait_pair PID_A PID_B: archive every 5 minutes until both workers end, then once more; fails when
 # a worker was stopped by a signal (exit >= 128), so a stopped grid does not go on

@@ -18,6 +18,7 @@ import spread
 from spread.algos import build_method
 from spread.data.hdf5 import read_task_demos
 from spread.training import resolve_config, run_training
+from spread.training import trainer as trainer_module
 from spread.training.first_stage import FirstStageWarning, tree_source_digest
 from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable, differing_keys
 
@@ -79,6 +80,20 @@ def test_another_seed_or_setting_does_not_match(demo_dir, tmp_path):
     other = _run("er", "smoke", ["train.lr=0.002"], demo_dir, tmp_path / "er", cache)
     assert "first_stage_shared" not in other
     assert len(list(cache.glob("*.safetensors"))) == 2
+
+
+def test_a_snapshot_from_another_kind_of_cpu_is_loaded(demo_dir, tmp_path, monkeypatch):
+    """One snapshot serves every machine of a sweep: a run on another CPU kind loads it (it would
+    train other last digits itself), and results.json says which CPU the run itself had."""
+    cache = tmp_path / "first_stages"
+    _run("sequential", "smoke", [], demo_dir, tmp_path / "seq", cache)
+    other_cpu = {**trainer_module.versions(), "cpu": "ANOTHER_KIND"}
+    monkeypatch.setattr(trainer_module, "versions", lambda: other_cpu)
+    results = _run("er", "smoke", [], demo_dir, tmp_path / "er", cache)
+    assert results["first_stage_shared"] is True
+    assert results["versions"]["cpu"] == "ANOTHER_KIND"
+    monkeypatch.setattr(trainer_module, "versions", lambda: {**other_cpu, "torch": "0.0"})
+    assert "first_stage_shared" not in _run("er", "smoke", [], demo_dir, tmp_path / "er2", cache)
 
 
 def test_other_demonstrations_do_not_match(tmp_path):
@@ -160,3 +175,27 @@ def test_training_never_imports_the_report_code():
     check = f"{imports}; import sys; print(sorted(m for m in sys.modules if m.startswith('spread.report')))"
     out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_an_archived_first_stage_is_loaded_on_a_fresh_machine(tmp_path):
+    """archive_runs --first-stages, the runs folder lost, --restore: the next method loads it."""
+    from test_experiments import load_script
+
+    archive_runs = load_script("archive_runs")
+    runs, dest = tmp_path / "runs", tmp_path / "archive"
+    cache, demos, grid = runs / "first_stages", runs / "demos", runs / "tabletop_object"
+    _run("sequential", "smoke", [], demos, grid / "sequential" / "default" / "seed0", cache)
+    archive_runs.archive(runs, dest)
+    assert not (dest / "first_stages").exists()  # only when asked: a paper-preset snapshot is large
+    archive_runs.archive(runs, dest, first_stages=True)
+    (snapshot,) = (dest / "first_stages").glob("*.safetensors")
+    checksum = json.loads(snapshot.with_suffix(".json").read_text())
+    assert checksum["source_run"] == "tabletop_object/sequential/default/seed0"  # no path of this machine
+    assert not list((dest / "first_stages").glob("*.lock"))
+
+    shutil.rmtree(runs)
+    archive_runs.restore(dest, runs)
+    assert (cache / snapshot.name).read_bytes() == snapshot.read_bytes()
+    results = _run("er", "smoke", [], demos, grid / "er" / "default" / "seed0", cache)
+    assert results["first_stage_shared"] is True
+    assert _differs_from_golden(results, "smoke_er") == []

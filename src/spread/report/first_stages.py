@@ -1,9 +1,10 @@
 """Runs that should share a first stage but do not: a note in the report, not a silent comparison.
 
 Methods whose first stage is plain behaviour cloning learn it bit for bit alike for one config and
-seed on one kind of CPU (docs/training.md, "One first stage"). Runs gathered from machines with
-other CPU kernels, or from other code, start from other first-stage policies; the report says so,
-because their comparison then carries that variation too, like another seed.
+seed on one kind of CPU, or load it from one cache (docs/training.md, "One first stage"). Runs
+gathered from machines with other CPU kernels and no shared cache, or from other code, start from
+other first-stage policies; the report says so, because their comparison then carries that
+variation too, like another seed.
 """
 
 from __future__ import annotations

@@ -129,7 +129,7 @@ def versions() -> dict[str, str]:
     out = {"spread": spread.__version__, "torch": torch.__version__, "numpy": np.__version__}
     out["python"] = platform.python_version()
     # the CPU kernels torch dispatches to (AVX2, AVX512, ...): they round differently, so two
-    # machines train the same config to different last digits (and first stages)
+    # machines train the same config to different last digits
     out["cpu"] = torch.backends.cpu.get_cpu_capability()
     try:
         import mujoco
