@@ -292,3 +292,75 @@ def test_a_libero_policy_runs_on_libero(tmp_path):
     (entry,) = record["tasks"]
     assert entry["index"] == 0 and entry["init_state_ids"] == [3] and entry["lengths"] == [3]
     assert (out / entry["videos"][0]["file"]).stat().st_size > 0
+
+
+class Interrupt(Exception):
+    pass
+
+
+def episodes(record: dict) -> list[dict]:
+    return [{k: v for k, v in task.items() if k != "wall_s"} for task in record["tasks"]]
+
+
+def error_lines(capsys) -> list[str]:
+    return [line for line in capsys.readouterr().err.strip().splitlines() if "Loading weights" not in line]
+
+
+def test_an_interrupted_evaluation_resumes_after_its_last_finished_task(trained, spy, tmp_path, monkeypatch):
+    run_dir, _, _ = trained
+    args = ["eval", str(run_dir), "--workers", "0", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "straight")]) == 0
+    straight = eval_json(tmp_path / "straight")
+    assert straight["tasks_resumed"] == 0 and len(straight["tasks"]) == 2
+
+    out, calls = tmp_path / "cut", len(spy.calls)
+
+    def cut_after_one_task(*a, **k):
+        if len(spy.calls) > calls:
+            raise Interrupt("the machine went")
+        return spy(*a, **k)
+
+    monkeypatch.setattr(spread.evaluation.rollout, "evaluate", cut_after_one_task)
+    with pytest.raises(Interrupt):
+        main([*args, "--out", str(out)])
+    kept = eval_json(out)
+    assert kept["status"] == "running" and episodes(kept) == episodes(straight)[:1]
+
+    monkeypatch.setattr(spread.evaluation.rollout, "evaluate", spy)
+    calls = len(spy.calls)
+    assert main([*args, "--out", str(out)]) == 0
+    resumed = eval_json(out)
+    assert [c["task"] for c in spy.calls[calls:]] == [straight["tasks"][1]["index"]]  # only what was left
+    assert resumed["status"] == "complete" and resumed["tasks_resumed"] == 1
+    assert resumed["tasks"][0] == kept["tasks"][0]  # kept as written
+    assert episodes(resumed) == episodes(straight) and resumed["success_rate"] == straight["success_rate"]
+    calls = len(spy.calls)
+    assert main([*args, "--out", str(out)]) == 0  # complete: nothing to evaluate again
+    assert len(spy.calls) == calls and eval_json(out)["tasks"] == resumed["tasks"]
+
+
+def test_another_evaluation_or_a_damaged_one_in_the_folder_is_refused_and_kept(trained, tmp_path, capsys):
+    run_dir, _, _ = trained
+    out = tmp_path / "out"
+    base = ["eval", str(run_dir), "--workers", "0", "--no-progress", "--tasks", "0", "--out", str(out)]
+    assert main([*base, "--max-steps", "3"]) == 0
+    before = (out / "eval.json").read_bytes()
+    capsys.readouterr()
+    assert main([*base, "--max-steps", "4", "--init-states", "heldout"]) == 2
+    (err,) = error_lines(capsys)
+    assert "holds another evaluation (it differs in init_states, max_steps)" in err
+    assert (out / "eval.json").read_bytes() == before
+    (out / "eval.json").write_text('{"tasks": [')  # cut off mid-write by something else
+    assert main([*base, "--max-steps", "3"]) == 2
+    (err,) = error_lines(capsys)
+    assert "eval.json is not a readable eval.json" in err and (out / "eval.json").read_text() == '{"tasks": ['
+
+
+def test_a_second_evaluation_into_the_same_folder_stops_at_once(trained, tmp_path, capsys):
+    from spread.training.run_lock import RunLock
+
+    out = tmp_path / "out"
+    with RunLock(out):  # another `spread eval` (or run) holds the folder
+        assert main(["eval", str(trained[0]), "--workers", "0", "--no-progress", "--out", str(out)]) == 2
+    (err,) = error_lines(capsys)
+    assert "is in use by another run" in err and not (out / "eval.json").exists()

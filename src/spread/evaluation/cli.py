@@ -392,14 +392,52 @@ def matrix_success(plan: Plan, task: int) -> float | None:
     return plan.results["success_matrix"][row][position]
 
 
+# what makes two eval.json files the same evaluation; where it ran (workers, device, versions) does not
+SAME_EVALUATION = (
+    "schema_version", "benchmark", "policy", "policy_sha256", "run_benchmark", "algo", "run_seed", "stage",
+    "init_states", "max_steps", "settle_steps", "image_size", "text_encoder", "text_norm", "policy_config",
+    "run_config",
+)  # fmt: skip
+
+
+def _planned(entry: dict) -> tuple:
+    return entry["index"], entry["seed"], list(entry["init_state_ids"])
+
+
+def tasks_done_before(path: Path, record: dict, planned: list[tuple]) -> list[dict]:
+    """The tasks an earlier run of this same evaluation already wrote into ``path`` (an interrupted
+    run resumes after them; a finished one is all of them). Another evaluation there is refused:
+    overwriting it would lose it."""
+    if not path.exists():
+        return []
+    try:
+        earlier = json.loads(path.read_text())
+        done = earlier["tasks"]
+        ours = json.loads(json.dumps({key: record[key] for key in SAME_EVALUATION}))  # tuples as lists
+        differs = [key for key in SAME_EVALUATION if earlier.get(key) != ours[key]]
+        if not differs and [_planned(t) for t in done] != planned[: len(done)]:
+            differs = ["tasks, seeds or init states"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise EvalError(
+            f"{path} is not a readable eval.json ({exc}); delete it or give another --out"
+        ) from None
+    if differs:
+        raise EvalError(
+            f"{path} holds another evaluation (it differs in {', '.join(differs)}); "
+            "give another --out or delete it"
+        )
+    return done
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm.auto import tqdm
 
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
-    from spread.files import atomic_write_json
+    from spread.files import atomic_write_json, sha256_file
     from spread.training.checkpoint import load_policy
+    from spread.training.run_lock import RunLock
     from spread.training.trainer import resolve_device, versions
 
     started = time.perf_counter()
@@ -412,6 +450,8 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(device_cfg)
     policy = load_policy(saved.folder, device)
     text_dim = int(embeddings[plan.tasks[0]].shape[-1])
+    out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
+    lock = RunLock(out)
     try:
         check_fits(
             policy.config,
@@ -422,8 +462,7 @@ def run(args: argparse.Namespace) -> int:
             cfg,
             keep_env=plan.n_workers == 0,
         )
-        out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
-        out.mkdir(parents=True, exist_ok=True)
+        lock.acquire()  # a second `spread eval` into OUT stops at once, with the holder named
         settings = {
             "n_workers": plan.n_workers,
             "image_size": cfg.data.image_size,
@@ -434,6 +473,7 @@ def run(args: argparse.Namespace) -> int:
             "status": "running",
             "benchmark": bench.name,
             "policy": str(saved.folder.resolve()),
+            "policy_sha256": sha256_file(saved.folder / "model.safetensors"),
             "run_dir": str(saved.run_dir.resolve()),
             "run_benchmark": cfg.benchmark,
             "algo": cfg.algo.name,
@@ -453,9 +493,15 @@ def run(args: argparse.Namespace) -> int:
             "success_rate": None,
             "versions": versions(),
         }
-        for task in plan.tasks:
-            ids, position = plan.init_ids[task], plan.positions[task]
-            seed = task_seed(cfg.seed, saved.stage, position, task)
+        seeds = {k: task_seed(cfg.seed, saved.stage, plan.positions[k], k) for k in plan.tasks}
+        planned = [(k, seeds[k], plan.init_ids[k]) for k in plan.tasks]
+        record["tasks"] = tasks_done_before(out / "eval.json", record, planned)
+        record["tasks_resumed"] = len(record["tasks"])  # evaluated by an earlier, interrupted run
+        if record["tasks"] and not args.no_progress:
+            done = f"{len(record['tasks'])} of {len(planned)} task(s) already evaluated"
+            print(f"resuming {out / 'eval.json'}: {done}", file=sys.stderr)
+        for task in plan.tasks[len(record["tasks"]) :]:
+            ids, position, seed = plan.init_ids[task], plan.positions[task], seeds[task]
             runner = PolicyRunner(policy, embeddings[task], policy.config.seq_len, device, seed=seed)
             language = bench.task(task).language
             bar = tqdm(total=len(ids), desc=f"task {task}", unit="ep", leave=False, disable=args.no_progress)
@@ -482,12 +528,13 @@ def run(args: argparse.Namespace) -> int:
             if not args.no_progress:
                 done = f"{sum(result.successes)}/{len(ids)} in {result.wall_s:.0f} s"
                 tqdm.write(f"  task {task} ({language!r}): {done}", file=sys.stderr)
+        record["status"] = "complete"
+        record["success_rate"] = float(np.mean([t["success_rate"] for t in record["tasks"]]))
+        record["wall_s"] = round(time.perf_counter() - started, 3)  # this run's (tasks_resumed: not in it)
+        atomic_write_json(out / "eval.json", record)
     finally:
         close_shared_pool()  # the workers, and the in-process env check_fits may have left
-    record["status"] = "complete"
-    record["success_rate"] = float(np.mean([t["success_rate"] for t in record["tasks"]]))
-    record["wall_s"] = round(time.perf_counter() - started, 3)
-    atomic_write_json(out / "eval.json", record)
+        lock.release()
     print(
         f"{cfg.algo.name} stage {saved.stage} on {bench.name} ({plan.label} init states): success "
         f"{record['success_rate']:.3f} over {len(plan.tasks)} task(s) -> {out / 'eval.json'}"
