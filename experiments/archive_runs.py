@@ -4,7 +4,7 @@
 
 For every complete run under RUNS it copies ``results.json`` (which holds the run's whole
 configuration, success matrix, curves and metrics), ``sweep_request.json`` and the evaluations
-``spread eval RUN --out RUN/eval/<name>`` wrote (as ``eval_<name>.json``) to the same place
+``spread eval RUN --out RUN/eval/<name>`` completed (as ``eval_<name>.json``) to the same place
 under DEST, without checkpoints or policies: ``spread report DEST`` then rebuilds every table and
 figure but the videos, and a copy of DEST put back under a runs folder lets ``spread sweep`` skip
 those runs. Paths under RUNS (the demo cache, say) are written relative to RUNS, so the archive
@@ -122,7 +122,9 @@ def archive(
         if request_path.exists():
             files[REQUEST_FILE] = relative_paths(read_json(request_path), runs, request_path)
         for path in sorted(run_dir.glob("eval/*/eval.json")):  # `spread eval RUN --out RUN/eval/X`
-            files[f"eval_{path.parent.name}.json"] = relative_paths(read_json(path), runs, path)
+            evaluation = read_json(path)
+            if evaluation.get("status") == "complete":  # one still running resumes where it is
+                files[f"eval_{path.parent.name}.json"] = relative_paths(evaluation, runs, path)
         if policies and (run_dir / "config.json").is_file():
             config_path = run_dir / "config.json"
             files["config.json"] = relative_paths(read_json(config_path), runs, config_path)

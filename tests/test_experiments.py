@@ -412,7 +412,9 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     (run_dir / "sweep_request.json").write_text(json.dumps(spec.request()))
     (run_dir / "eval" / "heldout").mkdir(parents=True)  # what `spread eval RUN --out RUN/eval/heldout` wrote
     evaluation = {"policy": str(run_dir.resolve() / "policies" / "stage_1"), "success_rate": 0.5}
-    (run_dir / "eval" / "heldout" / "eval.json").write_text(json.dumps(evaluation))
+    (run_dir / "eval" / "heldout" / "eval.json").write_text(json.dumps({**evaluation, "status": "complete"}))
+    (run_dir / "eval" / "official").mkdir()  # interrupted: it resumes there, the archive waits for it
+    (run_dir / "eval" / "official" / "eval.json").write_text(json.dumps({**evaluation, "status": "running"}))
     running = runs / "tabletop_object" / "spread" / "default" / "seed0"
     running.mkdir(parents=True)
     (running / "results.json").write_text(json.dumps({**results, "status": "running"}))
@@ -424,7 +426,8 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     names = ["eval_heldout.json", "results.json", "sweep_request.json"]
     assert sorted(p.name for p in copied.iterdir()) == names
     kept_eval = json.loads((copied / "eval_heldout.json").read_text())
-    assert kept_eval == {"policy": "tabletop_object/er/default/seed0/policies/stage_1", "success_rate": 0.5}
+    policy = "tabletop_object/er/default/seed0/policies/stage_1"
+    assert kept_eval == {"policy": policy, "success_rate": 0.5, "status": "complete"}
     kept = json.loads((copied / "results.json").read_text())
     assert kept["config"]["data"]["demo_dir"] == "demos/tabletop_object_32px_v3"
     del kept["config"], results["config"]
