@@ -504,3 +504,41 @@ def test_report_says_when_runs_that_share_a_first_stage_start_from_different_one
     assert "tabletop_object, seed 0" in notes[0] and "2 different ones" in notes[0]
     assert f"er, sequential (c_00 {stage0[0]:g}" in notes[0] and "spread (c_00 0.55" in notes[0]
     assert "## Notes" in (tmp_path / "report_differ" / "report.md").read_text()
+
+
+def _evaluation(stage: int, init_states: str, successes: dict, status="complete") -> str:
+    """An eval.json as `spread eval` writes it, with only the fields the report reads besides."""
+    tasks = [{"index": k, "language": f"do task {k}", "successes": s} for k, s in successes.items()]
+    rate = float(np.mean([np.mean(s) for s in successes.values()]))
+    record = {"status": status, "stage": stage, "init_states": init_states, "tasks": tasks}
+    return json.dumps({**record, "success_rate": rate})
+
+
+def test_saved_policy_evaluations_sit_beside_the_success_matrix(tmp_path: Path) -> None:
+    results = synthetic_results("spread", 0)
+    run = write_run(tmp_path / "runs", results)
+    last = K - 1
+    heldout = {0: [True, False, False, False], 1: [True, True, False, False]}
+    (run / "eval_heldout.json").write_text(_evaluation(last, "heldout", heldout))
+    (run / "eval" / "official").mkdir(parents=True)  # a run folder's layout, before archiving
+    official = {0: [True, True, False, False], 1: [True, True, True, True]}
+    (run / "eval" / "official" / "eval.json").write_text(_evaluation(last, "official", official))
+    (run / "eval_partial.json").write_text(_evaluation(last, "ids0-1", {0: [True]}, "running"))
+    (run / "eval_cut.json").write_text('{"status": "complete", "tasks": [')
+
+    report = build_report([tmp_path / "runs"], tmp_path / "report", figures=False)
+    text = (tmp_path / "report" / "report.md").read_text()
+    matrix = results["success_matrix"][last]
+    assert "## Saved-policy evaluations (`spread eval`)" in text
+    where = "tabletop_object/spread/default/seed0"
+    assert f"#### spread on tabletop_object, seed 0 ({where}), stage {last} policy" in text
+    assert "| task | success matrix (stage 3) | heldout | official |" in text
+    assert f"| 0: do task 0 | {matrix[0]:.2f} | 0.25 (1/4) | 0.50 (2/4) |" in text
+    assert f"| 1: do task 1 | {matrix[1]:.2f} | 0.50 (2/4) | 1.00 (4/4) |" in text
+    assert "| mean |  | 0.38 | 0.75 |" in text
+    assert sorted(e["name"] for e in report.evaluation_summary) == ["heldout", "official"]
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["evaluations"][0]["tasks"][1] == {"index": 1, "successes": 2, "episodes": 4}
+    partial = "eval_partial.json: still running (stage 3, 1 task(s) so far); left out"
+    assert any(partial in note for note in report.notes)
+    assert any("eval_cut.json: not a readable eval.json" in note for note in report.notes)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from spread.report.aggregate import ReportGroup, group_runs
+from spread.report.evaluations import evaluations_section
 from spread.report.figures import group_figures
 from spread.report.first_stages import first_stage_notes
 from spread.report.runs import LoadedRuns, load_runs
@@ -31,6 +32,8 @@ class Report:
     skipped: list[ResultsError]
     index: Path  # report.md
     notes: list[str] = field(default_factory=list)
+    evaluations: list[str] = field(default_factory=list)  # Markdown: the saved-policy evaluations
+    evaluation_summary: list[dict] = field(default_factory=list)
 
     def markdown_tables(self) -> str:
         """Every main table as Markdown (what `spread report` and `spread quickstart` print)."""
@@ -71,6 +74,10 @@ def build_report(
 
     report = Report(out_dir=out_dir, groups=outputs, skipped=loaded.skipped, index=out_dir / "report.md")
     report.notes += first_stage_notes(loaded.runs)
+    single = Path(run_paths[0]).resolve() if len(run_paths) == 1 else None
+    root = single if single is not None and single.is_dir() else None
+    report.evaluations, notes, report.evaluation_summary = evaluations_section(loaded.runs, root)
+    report.notes += notes
     if videos:
         from spread.report.videos import write_videos
 
@@ -102,6 +109,7 @@ def _index_markdown(report: Report) -> str:
         if images:
             lines += ["#### Figures", ""]
             lines += [f"![{p.stem}]({p.relative_to(report.out_dir).as_posix()})" for p in images]
+    lines += report.evaluations
     if report.skipped:
         lines += ["", "## Skipped results files (failed validation)", ""]
         lines += [f"- {error}" for error in report.skipped]
@@ -140,7 +148,12 @@ def _summary(report: Report) -> dict:
                 "files": [str(p.relative_to(report.out_dir)) for p in output.files],
             }
         )
-    return {"groups": groups, "skipped": [str(e) for e in report.skipped], "notes": report.notes}
+    return {
+        "groups": groups,
+        "evaluations": report.evaluation_summary,
+        "skipped": [str(e) for e in report.skipped],
+        "notes": report.notes,
+    }
 
 
 def _finite_or_none(value: float) -> float | None:
