@@ -35,9 +35,11 @@ for method in "${METHODS[@]}"; do
   python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --policies --first-stages > /dev/null  # eval anywhere, one first stage
 done
 
-for run in "$OUT/$BENCH"/*/*/seed0; do
-  rel="${run#"$OUT"/}"
-  for mode in heldout official; do
+# held-out states first for every run (what the success matrix cannot show), then the official ones;
+# an evaluation cut off by the end of a session resumes at its next task when this runs again
+for mode in heldout official; do
+  for run in "$OUT/$BENCH"/*/*/seed0; do
+    rel="${run#"$OUT"/}"
     dest="$ARCHIVE/$rel/eval_$mode.json"
     [ -f "$dest" ] && continue
     if [ ! -d "$run/policies" ]; then
