@@ -392,9 +392,10 @@ def matrix_success(plan: Plan, task: int) -> float | None:
     return plan.results["success_matrix"][row][position]
 
 
-# what makes two eval.json files the same evaluation; where it ran (workers, device, versions) does not
+# what makes two eval.json files the same evaluation; where it ran (workers, device, versions, the
+# folder's path: a run folder may move) does not
 SAME_EVALUATION = (
-    "schema_version", "benchmark", "policy", "policy_sha256", "run_benchmark", "algo", "run_seed", "stage",
+    "schema_version", "benchmark", "policy_sha256", "run_benchmark", "algo", "run_seed", "stage",
     "init_states", "max_steps", "settle_steps", "image_size", "text_encoder", "text_norm", "policy_config",
     "run_config",
 )  # fmt: skip
