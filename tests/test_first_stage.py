@@ -13,6 +13,7 @@ from pathlib import Path
 
 import h5py
 import pytest
+import torch
 
 import spread
 from spread.algos import build_method
@@ -21,6 +22,8 @@ from spread.training import resolve_config, run_training
 from spread.training import trainer as trainer_module
 from spread.training.first_stage import FirstStageWarning, tree_source_digest
 from test_golden import DETERMINISTIC, GOLDEN, QUICK_SHORT, comparable, differing_keys
+
+CPU = torch.backends.cpu.get_cpu_capability()
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +39,7 @@ def _run(algo, preset, extra, demo_dir, out, cache):
 def _differs_from_golden(results: dict, case: str, shared: bool = True) -> list[str]:
     got = comparable(results)
     assert got.pop("first_stage_shared", False) is shared, "the first stage was not loaded / trained as meant"
+    got.pop("first_stage")  # which snapshot: the golden runs had no cache
     golden = json.loads((GOLDEN / f"{case}.json").read_text())
     # the config is the run's own (the golden one predates keys added since), everything else must match
     return differing_keys(golden, got)
@@ -56,6 +60,8 @@ def test_a_loaded_first_stage_ends_as_a_trained_one(trainer, loader, preset, ext
     assert len(list(cache.glob("*.safetensors"))) == 1
     second = _run(loader, preset, extra, demo_dir, tmp_path / loader, cache)
     assert _differs_from_golden(second, f"{preset}_{loader}") == []
+    (key,) = [p.stem for p in cache.glob("*.safetensors")]
+    assert first["first_stage"] == second["first_stage"] == {"key": key, "trained_on_cpu": CPU}
 
 
 def test_a_damaged_snapshot_is_trained_again_and_rewritten(demo_dir, tmp_path):
@@ -91,7 +97,7 @@ def test_a_snapshot_from_another_kind_of_cpu_is_loaded(demo_dir, tmp_path, monke
     monkeypatch.setattr(trainer_module, "versions", lambda: other_cpu)
     results = _run("er", "smoke", [], demo_dir, tmp_path / "er", cache)
     assert results["first_stage_shared"] is True
-    assert results["versions"]["cpu"] == "ANOTHER_KIND"
+    assert results["versions"]["cpu"] == "ANOTHER_KIND" and results["first_stage"]["trained_on_cpu"] == CPU
     monkeypatch.setattr(trainer_module, "versions", lambda: {**other_cpu, "torch": "0.0"})
     assert "first_stage_shared" not in _run("er", "smoke", [], demo_dir, tmp_path / "er2", cache)
 
@@ -152,7 +158,7 @@ def test_a_run_waits_for_the_first_stage_another_process_is_training(demo_dir, t
     assert "waiting for another run to finish the first stage" in capfd.readouterr().err
     assert results["first_stage_shared"] is True
     got, want = comparable(results), comparable(reference)
-    got.pop("first_stage_shared")
+    got.pop("first_stage_shared"), got.pop("first_stage")
     assert sorted(k for k in set(got) | set(want) if k != "config" and got.get(k) != want.get(k)) == []
 
 

@@ -496,13 +496,19 @@ def test_report_says_when_runs_that_share_a_first_stage_start_from_different_one
         write_run(tmp_path / "alike", results)
     assert build_report([tmp_path / "alike"], tmp_path / "report_alike", figures=False).notes == []
 
-    other = _with_first_stage(synthetic_results("spread", 0), 0.55, [0.0, 0.3, 0.55])
-    for results in (er, other, _with_first_stage(synthetic_results("sequential", 0), *stage0)):
+    other = _with_first_stage(
+        synthetic_results("spread", 0, versions={"cpu": "AVX512"}), 0.55, [0.0, 0.3, 0.55]
+    )
+    # ER ran on an AVX-512 machine but loaded the snapshot Sequential trained on an AVX2 one
+    er = {**er, "versions": {"cpu": "AVX512"}, "first_stage": {"key": "k", "trained_on_cpu": "AVX2"}}
+    sequential = _with_first_stage(synthetic_results("sequential", 0, versions={"cpu": "AVX2"}), *stage0)
+    for results in (er, other, sequential):
         write_run(tmp_path / "differ", results)
     notes = build_report([tmp_path / "differ"], tmp_path / "report_differ", figures=False).notes
     assert len(notes) == 1
     assert "tabletop_object, seed 0" in notes[0] and "2 different ones" in notes[0]
     assert f"er, sequential (c_00 {stage0[0]:g}" in notes[0] and "spread (c_00 0.55" in notes[0]
+    assert "CPU AVX2)" in notes[0] and "CPU AVX512)" in notes[0]
     assert "## Notes" in (tmp_path / "report_differ" / "report.md").read_text()
 
 

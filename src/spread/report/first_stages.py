@@ -36,6 +36,13 @@ def _training_config(run: RunResult) -> dict:
     return {k: v for k, v in with_defaults(training).items() if k not in _NOT_TRAINING}
 
 
+def _trained_on(run: RunResult) -> str:
+    """The CPU kind that trained the run's first stage: the snapshot's when it shared one (a run
+    that loaded it may have run elsewhere), else the run's own."""
+    shared = run.raw.get("first_stage") or {}
+    return str(shared.get("trained_on_cpu") or run.raw.get("versions", {}).get("cpu", "not recorded"))
+
+
 def _first_stage(run: RunResult) -> tuple:
     return run.success_matrix[0][0], tuple(run.curves[0])
 
@@ -58,7 +65,7 @@ def first_stage_notes(runs: list[RunResult]) -> list[str]:
         parts = []
         for (c00, curve), same in kinds.items():
             names = ", ".join(sorted({r.algo for r in same}))
-            cpus = sorted({str(r.raw.get("versions", {}).get("cpu", "not recorded")) for r in same})
+            cpus = sorted({_trained_on(r) for r in same})
             curve_text = " / ".join(f"{c:g}" for c in curve)
             parts.append(f"{names} (c_00 {c00:g}, stage-0 curve {curve_text}, CPU {', '.join(cpus)})")
         run = members[0]

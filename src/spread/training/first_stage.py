@@ -31,8 +31,8 @@ import spread
 from spread.files import atomic_write_json, sha256_file, waiting_lock
 from spread.training.checkpoint import CheckpointError, load_tree, save_tree
 
-# what a first stage writes into results.json (its curves, losses, audit and timings)
-SHARED_RESULT_KEYS = ("curves", "curve_epochs", "losses", "audit", "timings")
+# what a first stage writes into results.json (its curves, losses, audit, timings and provenance)
+SHARED_RESULT_KEYS = ("curves", "curve_epochs", "losses", "audit", "timings", "first_stage")
 
 
 class FirstStageWarning(UserWarning):

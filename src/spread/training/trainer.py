@@ -684,6 +684,9 @@ class Trainer:
     def _save_first_stage(self, best_state: dict, best_epoch: int) -> None:
         if self.first_stages is None:
             return
+        key = self._first_stage_key()
+        # which snapshot every run that shares it started from, and the CPU kind that trained it
+        self.results["first_stage"] = {"key": key, "trained_on_cpu": versions()["cpu"]}
         snapshot = {
             "best_policy": best_state,
             "best_epoch": best_epoch,
@@ -694,7 +697,7 @@ class Trainer:
             "step": self.ctx.step,
         }
         try:
-            self.first_stages.save(self._first_stage_key(), snapshot, source=str(self.out))
+            self.first_stages.save(key, snapshot, source=str(self.out))
         except OSError as exc:  # a cache that cannot be written costs the next run time, not this run
             warnings.warn(f"first stage not shared: {exc}", FirstStageWarning, stacklevel=2)
         self._first_stage_hold.close()  # a run waiting for this stage loads it now
