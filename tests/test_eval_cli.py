@@ -3,6 +3,7 @@
 import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -364,3 +365,45 @@ def test_a_second_evaluation_into_the_same_folder_stops_at_once(trained, tmp_pat
         assert main(["eval", str(trained[0]), "--workers", "0", "--no-progress", "--out", str(out)]) == 2
     (err,) = error_lines(capsys)
     assert "is in use by another run" in err and not (out / "eval.json").exists()
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (this container's init may leave exited children unreaped a while)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_sigterm_stops_at_once_keeps_the_finished_tasks_and_leaves_no_worker(trained, tmp_path):
+    """What the end of a session does to a LIBERO evaluation: one line, exit 143, workers gone."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "stopped"
+    what = ["--init-states", "0-19", "--max-steps", "100", "--no-progress"]
+    command = [sys.executable, "-m", "spread.cli", "eval", str(trained[0]), "--out", str(out), "--workers=2"]
+    child = subprocess.Popen(
+        [*command, *what], stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    deadline = time.monotonic() + 300
+    while not ((out / "eval.json").exists() and eval_json(out)["tasks"]):
+        assert child.poll() is None and time.monotonic() < deadline, "no task was ever finished"
+        time.sleep(0.2)
+    workers = [int(p) for p in subprocess.run(["pgrep", "-P", str(child.pid)], capture_output=True,
+                                              text=True).stdout.split()]  # fmt: skip
+    child.send_signal(signal.SIGTERM)
+    err = child.communicate(timeout=60)[1]
+    lines = [line for line in err.strip().splitlines() if "Loading weights" not in line]
+    assert child.returncode == 128 + signal.SIGTERM
+    assert lines[-1].startswith("spread eval: stopped by SIGTERM; the finished tasks are in")
+    kept = eval_json(out)
+    assert kept["status"] == "running" and len(kept["tasks"]) == 1
+    time.sleep(1)
+    assert workers and not [pid for pid in workers if _running(pid)], "a worker outlived it"
+    assert main(["eval", str(trained[0]), "--out", str(out), "--workers", "0", *what]) == 0
+    resumed = eval_json(out)
+    assert resumed["status"] == "complete" and resumed["tasks_resumed"] == 1 and len(resumed["tasks"]) == 2

@@ -1,7 +1,8 @@
 """SIGINT / SIGTERM as a request to stop at the next safe point (``StopRequest``).
 
 Training reads it at step boundaries (after a checkpoint), recording demos between episodes (the
-partial file keeps every finished demo).
+partial file keeps every finished demo). ``StopNow`` is for work without such a point (`spread
+eval`, whose file keeps every finished task): the signal raises where the code is.
 """
 
 from __future__ import annotations
@@ -57,3 +58,26 @@ class StopRequest:
             file=sys.stderr,
             flush=True,
         )
+
+
+class StopNow:
+    """SIGINT / SIGTERM raise ``StoppedBySignal`` where the code is, so ``finally`` blocks run (worker
+    pools closed, locks released) and the message says what was kept. Main thread only, as above."""
+
+    def __init__(self, kept: str, signals: tuple = StopRequest.SIGNALS):
+        self.kept, self.signals = kept, signals
+        self._previous: dict = {}
+
+    def __enter__(self) -> StopNow:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.signals}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def _handle(self, signum, frame) -> None:
+        self.__exit__()  # a second signal during the clean-up takes the default way
+        raise StoppedBySignal(f"stopped by {signal.Signals(signum).name}; {self.kept}", signum)

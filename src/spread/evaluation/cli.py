@@ -437,6 +437,7 @@ def run(args: argparse.Namespace) -> int:
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
     from spread.files import atomic_write_json, sha256_file
+    from spread.signals import StopNow
     from spread.training.checkpoint import load_policy
     from spread.training.run_lock import RunLock
     from spread.training.trainer import resolve_device, versions
@@ -453,7 +454,9 @@ def run(args: argparse.Namespace) -> int:
     text_dim = int(embeddings[plan.tasks[0]].shape[-1])
     out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
     lock = RunLock(out)
+    stop = StopNow(f"the finished tasks are in {out / 'eval.json'}; the same command resumes at the next")
     try:
+        stop.__enter__()  # a signal raises where the evaluation is: the finally below still runs
         check_fits(
             policy.config,
             bench,
@@ -534,6 +537,7 @@ def run(args: argparse.Namespace) -> int:
         record["wall_s"] = round(time.perf_counter() - started, 3)  # this run's (tasks_resumed: not in it)
         atomic_write_json(out / "eval.json", record)
     finally:
+        stop.__exit__()
         close_shared_pool()  # the workers, and the in-process env check_fits may have left
         lock.release()
     print(

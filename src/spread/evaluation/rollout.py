@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
+from spread.signals import StoppedBySignal
 
 # How long one reset or step may take in a worker before it is declared hung.
 WORKER_TIMEOUT_S = 300.0
@@ -402,9 +403,9 @@ def evaluate(
         if in_process is not None and cached:
             _drop_local_env()  # an env that failed (or was interrupted) mid-episode is not reused
             cached = False
-        if not isinstance(exc, Exception) and in_process is None:
-            # interrupted (Ctrl-C) while commands may be in flight: answers could be left in the
-            # pipes, so these workers cannot be trusted by the next call
+        if (not isinstance(exc, Exception) or isinstance(exc, StoppedBySignal)) and in_process is None:
+            # interrupted (Ctrl-C, a stop signal) while commands may be in flight: answers could be
+            # left in the pipes, so these workers cannot be trusted by the next call
             for slot in slots:
                 slot.worker.kill()
         raise
@@ -537,12 +538,16 @@ def _run_on(slots, episodes, where: Callable[[int | None], str], what: str, star
         try:
             start(slot, episode)
             started.append((slot, episode))
+        except StoppedBySignal:  # a stop, not the env's failure: no draining, the caller kills them
+            raise
         except Exception as exc:
             error = error or EvaluationError(f"{where(episode)}: {what} failed: {_describe(exc)}")
     values = []
     for slot, episode in started:
         try:
             values.append(slot.result())
+        except StoppedBySignal:
+            raise
         except Exception as exc:
             error = error or EvaluationError(f"{where(episode)}: {what} failed: {_describe(exc)}")
             if isinstance(slot, _RemoteSlot):
