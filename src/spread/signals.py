@@ -24,29 +24,33 @@ class StoppedBySignal(Exception):
         return (type(self), (str(self), self.signum))
 
 
-class StopRequest:
-    """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once.
-
-    Installed only in the main thread (signal handlers cannot be set elsewhere); the previous
-    handlers come back on exit.
-    """
+class _SignalHandlers:
+    """Installs ``self._handle`` for SIGINT / SIGTERM on enter and puts the previous handlers back
+    on exit; only in the main thread (signal handlers cannot be set elsewhere)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    _previous: dict
 
-    def __init__(self, when: str = "at the next step boundary after a checkpoint"):
-        self.when = when  # what the stop waits for, in the message a signal prints
-        self.signum: int | None = None
-        self._previous: dict = {}
-
-    def __enter__(self) -> StopRequest:
+    def __enter__(self):
         if threading.current_thread() is threading.main_thread():
             self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
         return self
 
     def __exit__(self, *exc) -> None:
-        for signum, handler in self._previous.items():
+        for signum, handler in getattr(self, "_previous", {}).items():
             signal.signal(signum, handler)
         self._previous = {}
+
+    def _handle(self, signum, frame) -> None:
+        raise NotImplementedError
+
+
+class StopRequest(_SignalHandlers):
+    """SIGINT / SIGTERM become a flag the loop reads at step boundaries; a second signal stops at once."""
+
+    def __init__(self, when: str = "at the next step boundary after a checkpoint"):
+        self.when = when  # what the stop waits for, in the message a signal prints
+        self.signum: int | None = None
 
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:  # asked twice: stop now (what was written last stays intact)
@@ -60,23 +64,12 @@ class StopRequest:
         )
 
 
-class StopNow:
+class StopNow(_SignalHandlers):
     """SIGINT / SIGTERM raise ``StoppedBySignal`` where the code is, so ``finally`` blocks run (worker
-    pools closed, locks released) and the message says what was kept. Main thread only, as above."""
+    pools closed, locks released) and the message says what was kept."""
 
-    def __init__(self, kept: str, signals: tuple = StopRequest.SIGNALS):
-        self.kept, self.signals = kept, signals
-        self._previous: dict = {}
-
-    def __enter__(self) -> StopNow:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.signals}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous = {}
+    def __init__(self, kept: str):
+        self.kept = kept
 
     def _handle(self, signum, frame) -> None:
         self.__exit__()  # a second signal during the clean-up takes the default way
