@@ -531,3 +531,42 @@ def test_archive_runs_running_names_a_corrupt_checkpoint_pointer(grid, tmp_path)
     result = subprocess.run(command, capture_output=True, text=True)
     assert result.returncode == 1 and "latest.json: corrupt checkpoint pointer" in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "a").exists()
+
+
+FAKE_SPREAD = """#!/usr/bin/env bash
+echo "$*" >> "$SPREAD_CALLS"
+"""
+
+
+ABLATED = (
+    "algo.lambda_image=0", "algo.lambda_text=0", "algo.lambda_extra=0", "algo.lambda_policy=0",
+    "algo.rank=16", "algo.rank=32", "algo.rank=48", "algo.top_fraction=0.5", "algo.top_fraction=1.0",
+)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "phases, runs",
+    [
+        ("1 2", [("0", "algo.distill_on=replay algo.lambda_image=0.0001"), ("0", "algo.lambda_image=0 "),
+                 ("1", "algo.feature_reduction=mean algo.lambda_image=0.005"), ("1", "default")]),
+        ("3", [("0", f"algo.feature_reduction=mean {change}") for change in ABLATED]),
+    ],
+)  # fmt: skip
+def test_long_ablations_runs_each_variant_once(tmp_path, phases, runs):
+    """The script's plan, with `spread` replaced by a recorder (the runs themselves are grid22's)."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
+    bin_dir.mkdir()
+    (bin_dir / "spread").write_text(FAKE_SPREAD)
+    (bin_dir / "spread").chmod(0o755)
+    path = f"{bin_dir}:{Path(sys.executable).parent}:{os.environ['PATH']}"  # python: this one
+    env = {**os.environ, "PATH": path, "SPREAD_CALLS": str(calls), "PHASES": phases, "ARCHIVE_EVERY": "0.1"}
+    folders = [str(tmp_path / "runs"), str(tmp_path / "archive")]
+    command = ["bash", str(EXPERIMENTS / "long_ablations.sh"), *folders]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    sweeps = sorted(line for line in calls.read_text().splitlines() if line.startswith("sweep"))
+    assert len(sweeps) == len(runs)
+    for seed, variant in runs:
+        assert sum(f"--seeds {seed} " in s and variant in s for s in sweeps) == 1, (seed, variant)
+    assert all("--benchmarks tabletop_spatial" in s and "--preset long" in s for s in sweeps)
+    assert calls.read_text().splitlines()[-1].startswith("report ")
