@@ -84,6 +84,16 @@ class RunResult:
         return len(self.success_matrix)
 
 
+def matrix_entry_after_stage(results: dict, stage: int, position: int | None) -> float | None:
+    """The success-matrix entry of the stream's ``position``-th task for the policy ``stage`` kept
+    (the row that stage filled last); None where the run has none."""
+    stages, matrix = results.get("stages") or [], results.get("success_matrix") or []
+    if position is None or stage >= len(stages) or not stages[stage]:
+        return None
+    row = stages[stage][-1]
+    return matrix[row][position] if position <= row < len(matrix) else None
+
+
 def _require(data: dict, key: str, path: Path, kind: type | tuple[type, ...]):
     if key not in data:
         raise ResultsError(path, key, "missing")

@@ -381,15 +381,15 @@ def plan_evaluation(args: argparse.Namespace) -> Plan:
 
 def matrix_success(plan: Plan, task: int) -> float | None:
     """The run's success-matrix entry for this very evaluation (same states, seed, horizon), if any."""
+    from spread.results import matrix_entry_after_stage
     from spread.training.seeding import eval_init_ids
 
-    cfg, bench, position = plan.cfg, plan.bench, plan.positions[task]
-    row = plan.results["stages"][plan.saved.stage][-1]  # the row this stage's policy filled last
-    if position is None or position > row or plan.init_ids[task] != eval_init_ids(cfg, bench, task, False):
+    cfg, bench = plan.cfg, plan.bench
+    if plan.init_ids[task] != eval_init_ids(cfg, bench, task, False):
         return None
     if plan.max_steps != (cfg.eval.max_steps or bench.max_steps):
         return None
-    return plan.results["success_matrix"][row][position]
+    return matrix_entry_after_stage(plan.results, plan.saved.stage, plan.positions[task])
 
 
 # what makes two eval.json files the same evaluation; where it ran (workers, device, versions, the

@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from spread.results import RunResult
+from spread.results import RunResult, matrix_entry_after_stage
 
 
 @dataclass
@@ -54,13 +54,9 @@ def _rate(successes: list) -> str:
 
 
 def _matrix_entry(run: RunResult, stage: int, task: int) -> str:
-    stages = run.raw.get("stages") or []
-    if task not in run.task_order or stage >= len(stages) or not stages[stage]:
-        return "–"
-    row, position = stages[stage][-1], run.task_order.index(task)
-    if row >= len(run.success_matrix) or position > row or run.success_matrix[row][position] is None:
-        return "–"
-    return f"{run.success_matrix[row][position]:.2f}"
+    position = run.task_order.index(task) if task in run.task_order else None
+    value = matrix_entry_after_stage(run.raw, stage, position)
+    return "–" if value is None else f"{value:.2f}"
 
 
 def _column(evaluation: Evaluation) -> str:
