@@ -40,6 +40,7 @@ from typing import Any
 from spread.results import RESULTS_FILE
 from spread.sweep import FIRST_STAGE_CACHE, REQUEST_FILE
 from spread.training.checkpoint import CheckpointError, CheckpointStore, saved_policy_stages, stage_policy_dir
+from spread.training.first_stage import FirstStageCache
 
 CHECKPOINTS = "checkpoints"
 
@@ -90,12 +91,6 @@ def last_policy(run_dir: Path) -> list[Path]:
     return sorted(p for p in stage_policy_dir(run_dir, stages[-1]).iterdir() if p.is_file())
 
 
-def first_stage_snapshots(cache: Path) -> list[tuple[Path, Path]]:
-    """A first-stage cache's (data, checksum file) pairs; locks and half-written snapshots left out."""
-    pairs = [(meta.with_suffix(".safetensors"), meta) for meta in sorted(cache.glob("*.json"))]
-    return [(data, meta) for data, meta in pairs if data.is_file()]
-
-
 def archive(
     runs: Path, dest: Path, running: bool = False, policies: bool = False, first_stages: bool = False
 ) -> tuple[list[Path], list[Path]]:
@@ -104,7 +99,7 @@ def archive(
     if ``first_stages``, the first-stage cache); returns (archived, left out)."""
     runs, inside = runs.resolve(), dest.resolve()
     archived, left_out = [], []
-    snapshots = first_stage_snapshots(runs / FIRST_STAGE_CACHE) if first_stages else []
+    snapshots = FirstStageCache(runs / FIRST_STAGE_CACHE).snapshot_files() if first_stages else []
     checksums = [relative_paths(read_json(meta), runs, meta) for _, meta in snapshots]  # its source run
     for results_path in sorted(runs.rglob(RESULTS_FILE)):
         run_dir = results_path.parent
@@ -162,7 +157,7 @@ def restore(dest: Path, runs: Path) -> list[Path]:
         else:
             continue
         restored.append(target)
-    for data, meta in first_stage_snapshots(dest / FIRST_STAGE_CACHE):
+    for data, meta in FirstStageCache(dest / FIRST_STAGE_CACHE).snapshot_files():
         target = runs / FIRST_STAGE_CACHE
         if not (target / meta.name).exists():
             target.mkdir(parents=True, exist_ok=True)

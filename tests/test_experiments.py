@@ -533,6 +533,30 @@ def test_archive_runs_running_names_a_corrupt_checkpoint_pointer(grid, tmp_path)
     assert "Traceback" not in result.stderr and not (tmp_path / "a").exists()
 
 
+@pytest.mark.parametrize(
+    "checksum, named",
+    [
+        ('{"sha256": "ab', "k.json: not JSON"),  # a cut-off write
+        ('{"sha256": "ab", "source_run": "/elsewhere/run"}',
+         "key 'source_run': '/elsewhere/run' is an absolute path"),  # another machine's folder
+    ],
+)  # fmt: skip
+def test_archive_runs_first_stages_names_a_bad_checksum_file_and_writes_nothing(tmp_path, checksum, named):
+    cache = tmp_path / "runs" / "first_stages"
+    cache.mkdir(parents=True)
+    (cache / "k.safetensors").write_bytes(b"tensors")
+    (cache / "k.json").write_text(checksum)
+    command = [
+        sys.executable,
+        str(EXPERIMENTS / "archive_runs.py"),
+        str(tmp_path / "runs"),
+        str(tmp_path / "a"),
+    ]
+    result = subprocess.run([*command, "--first-stages"], capture_output=True, text=True)
+    assert result.returncode == 1 and named in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "a" / "first_stages").exists()
+
+
 FAKE_SPREAD = """#!/usr/bin/env bash
 echo "$*" >> "$SPREAD_CALLS"
 """

@@ -83,6 +83,11 @@ class FirstStageCache:
     def _paths(self, key: str) -> tuple[Path, Path]:
         return self.root / f"{key}.safetensors", self.root / f"{key}.json"
 
+    def snapshot_files(self) -> list[tuple[Path, Path]]:
+        """Every saved snapshot as (data, checksum file); locks and half-written ones left out."""
+        pairs = [self._paths(meta.stem) for meta in sorted(self.root.glob("*.json"))]
+        return [(data, meta) for data, meta in pairs if data.is_file()]
+
     def hold(self, key: str):
         """A context that holds ``key`` (waiting, with a message, while another run trains it)."""
         return waiting_lock(
