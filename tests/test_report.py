@@ -24,7 +24,13 @@ from spread.results import MODALITIES, new_results, parse_results, write_results
 
 K = 4
 BASE_CONFIG = {
-    "algo": {"rank": 48, "top_fraction": 0.9, "lambda_image": 0.005, "lambda_text": 0.005},
+    "algo": {
+        "rank": 48,
+        "top_fraction": 0.9,
+        "lambda_image": 0.005,
+        "lambda_text": 0.005,
+        "feature_reduction": "mean",
+    },
     "train": {"epochs": 5, "batch_size": 32, "seed": 0},
     "out_dir": "somewhere",
 }
@@ -200,6 +206,9 @@ def test_ablations_are_their_own_rows_labelled_by_differing_keys(runs_root: Path
         no_image = copy.deepcopy(BASE_CONFIG)
         no_image["algo"]["lambda_image"] = 0.0
         write_run(runs_root, synthetic_results("spread", seed, config=no_image), tag="algo.lambda_image=0")
+        summed = copy.deepcopy(BASE_CONFIG)
+        summed["algo"].update(feature_reduction="sum", lambda_image=0.0001)
+        write_run(runs_root, synthetic_results("spread", seed, config=summed), tag="summed")
     report = build_report([runs_root], tmp_path / "report", figures=False, default_config=default_config)
     (output,) = report.groups
     assert output.main.row_labels == ["Sequential", "ER", "SPREAD"]  # ablations stay out of Table I
@@ -209,6 +218,11 @@ def test_ablations_are_their_own_rows_labelled_by_differing_keys(runs_root: Path
     assert rank_table.row_labels == ["SPREAD (default: rank=48)", "SPREAD (rank=16)"]
     loss_table = next(t for t in output.ablations if "loss components" in t.title)
     assert loss_table.row_labels == ["SPREAD (default: lambda_image=0.005)", "SPREAD (no lambda_image)"]
+    scale_table = next(t for t in output.ablations if "(distillation scale)" in t.title)
+    assert scale_table.row_labels == [
+        "SPREAD (default: feature_reduction=mean, lambda_image=0.005)",
+        "SPREAD (feature_reduction=sum, lambda_image=0.0001)",
+    ]
 
 
 def test_a_setting_the_method_never_reads_does_not_make_a_variant(tmp_path: Path) -> None:

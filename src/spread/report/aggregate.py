@@ -34,6 +34,8 @@ ABLATION_FAMILIES: dict[str, Callable[[str], bool]] = {
     "rank": lambda key: key == "rank" or key.endswith("_rank"),
     "top fraction": lambda key: "top_fraction" in key or "top_frac" in key,
     "loss components": lambda key: key.startswith("lambda") or key.endswith("_weight") or key == "weight",
+    # how the terms are scaled: their reduction, with or without new weights
+    "distillation scale": lambda key: key.endswith("_reduction") or key.startswith("lambda"),
 }
 
 
