@@ -388,6 +388,9 @@ def test_long_preset_is_quick_over_the_whole_stream():
     assert long.protocol.n_tasks == 0 and quick.protocol.n_tasks == 3
     assert (long.algo.n_memories, long.train.first_stage_epochs, long.train.n_epochs) == (500, 25, 5)
     assert (long.policy.size, long.data.image_size, long.train.lr) == (quick.policy.size, 32, quick.train.lr)
+    # the scale the 10-task calibration chose (docs/findings.md); quick keeps Eq. 2 as printed
+    assert (long.algo.distill_on, long.algo.feature_reduction) == ("replay", "mean")
+    assert (quick.algo.distill_on, quick.algo.feature_reduction) == ("batch", "sum")
 
 
 def test_libero_cpu_preset_is_quick_at_64_px_on_three_tasks():

@@ -244,6 +244,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_QUICK,
         "protocol.n_tasks": 0,
         "algo.n_memories": 500,
+        # distil the old policy on old windows, the feature terms per element: on the 10-task
+        # stream, Eq. 2 summed (LIBERO's whole batch) stopped fresh tasks (docs/findings.md)
+        "algo.distill_on": "replay",
+        "algo.feature_reduction": "mean",
         "train.first_stage_epochs": 25,
         "train.n_epochs": 5,
     },
