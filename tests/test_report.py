@@ -225,6 +225,34 @@ def test_ablations_are_their_own_rows_labelled_by_differing_keys(runs_root: Path
     ]
 
 
+def test_table_two_shows_the_last_policy_the_fresh_tasks_and_the_drift(tmp_path: Path) -> None:
+    """Final success, fresh tasks (own-stage success >= 0.5) and mean drift, over seeds, per suite."""
+    root = tmp_path / "runs"
+    runs = [synthetic_results("er", seed) for seed in range(2)]
+    runs[0]["success_matrix"][0][0] = 0.45  # seed 0 learnt task 0 to less than half when it was fresh
+    for results in runs:
+        write_run(root, results)
+    report = build_report([root], tmp_path / "report", figures=False, default_config=default_config)
+    (output,) = report.groups
+    table = output.details
+    assert table.row_labels == ["ER"]
+    finals = [np.mean(r["success_matrix"][-1]) for r in runs]
+    fresh = [sum(r["success_matrix"][k][k] >= 0.5 for k in range(K)) for r in runs]
+    drift = [np.mean(r["drift"]["agentview"]) for r in runs]
+    final_cell, fresh_cell, drift_cell, _ = table.cells[0]
+    assert final_cell.mean == pytest.approx(np.mean(finals)) and final_cell.n == 2
+    assert final_cell.stderr == pytest.approx(np.std(finals, ddof=1) / math.sqrt(2))
+    assert (fresh_cell.mean, fresh[0], fresh[1]) == pytest.approx(((K - 1 + K) / 2, K - 1, K))
+    assert drift_cell.mean == pytest.approx(np.mean(drift))
+    markdown = (tmp_path / "report" / "table2.md").read_text()
+    assert "fresh ≥ 0.5 ↑" in markdown and "agentview drift ↓" in markdown
+    assert f"{np.mean(fresh):.1f} ± 0.5" in markdown and f"{100 * np.mean(finals):.1f} ±" in markdown
+    assert "Table II" in report.index.read_text()
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    (entry,) = summary["groups"][0]["variants"]
+    assert entry["fresh"] == {"mean": np.mean(fresh), "stderr": 0.5, "n": 2}
+
+
 def test_a_setting_the_method_never_reads_does_not_make_a_variant(tmp_path: Path) -> None:
     """A preset that changes SPREAD's loss weights leaves Sequential's runs one variant."""
     root = tmp_path / "runs"

@@ -39,6 +39,38 @@ ABLATION_FAMILIES: dict[str, Callable[[str], bool]] = {
 }
 
 
+def _final_success(run: RunResult) -> float | None:
+    last = run.success_matrix[-1] if run.success_matrix else []
+    return float(np.mean(last)) if last and all(v is not None for v in last) else None
+
+
+def _fresh_tasks(run: RunResult) -> float | None:
+    diagonal = [row[k] if k < len(row) else None for k, row in enumerate(run.success_matrix)]
+    if not diagonal or any(v is None for v in diagonal):
+        return None
+    return float(sum(v >= FRESH_TASK_SUCCESS for v in diagonal))
+
+
+def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
+    def mean_drift(run: RunResult) -> float | None:
+        values = run.drift.get(modality) or []
+        return float(np.mean(values)) if values else None
+
+    return mean_drift
+
+
+# What a run's lifelong metrics leave out: how good its last policy is on every task, how many
+# tasks it learnt when they were fresh, and how far its features moved from one task to the next
+# (the mean over task changes of results.json's drift, on its fixed probe batch).
+FRESH_TASK_SUCCESS = 0.5
+RUN_QUANTITIES: dict[str, Callable[[RunResult], float | None]] = {
+    "final": _final_success,
+    "fresh": _fresh_tasks,
+    "drift_agentview": _mean_drift("agentview"),
+    "drift_eye_in_hand": _mean_drift("eye_in_hand"),
+}
+
+
 @dataclass(frozen=True)
 class GroupKey:
     """What must be equal for numbers to share one table."""
@@ -219,6 +251,11 @@ class Variant:
             return None
         stats = aggregate_metrics([r.metrics for r in self.runs])[name]
         return stats["mean"], stats["stderr"]
+
+    def quantity(self, name: str) -> tuple[float, float, int] | None:
+        """Mean, standard error and count over the seeds that have it of ``RUN_QUANTITIES[name]``."""
+        values = [v for v in (RUN_QUANTITIES[name](r) for r in self.runs) if v is not None]
+        return (*mean_stderr(values), len(values)) if values else None
 
 
 @dataclass
@@ -411,6 +448,7 @@ def mean_stderr_over_seeds(series: list[np.ndarray]) -> tuple[np.ndarray, np.nda
 __all__ = [
     "ABLATION_FAMILIES",
     "METRIC_NAMES",
+    "RUN_QUANTITIES",
     "GroupKey",
     "ReportGroup",
     "Variant",

@@ -8,12 +8,12 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from spread.report.aggregate import ReportGroup, group_runs
+from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, group_runs
 from spread.report.evaluations import evaluations_section
 from spread.report.figures import group_figures
 from spread.report.first_stages import first_stage_notes
 from spread.report.runs import LoadedRuns, load_runs
-from spread.report.tables import Table, ablation_tables, main_table, to_latex, to_markdown
+from spread.report.tables import Table, ablation_tables, details_table, main_table, to_latex, to_markdown
 from spread.results import ResultsError
 
 
@@ -22,6 +22,7 @@ class GroupOutput:
     group: ReportGroup
     main: Table
     ablations: list[Table]
+    details: Table  # Table II
     files: list[Path] = field(default_factory=list)
 
 
@@ -64,8 +65,14 @@ def build_report(
     outputs = []
     for group in groups:
         folder = out_dir / group.key.slug if len(groups) > 1 else out_dir
-        output = GroupOutput(group=group, main=main_table(group), ablations=ablation_tables(group))
+        output = GroupOutput(
+            group=group,
+            main=main_table(group),
+            ablations=ablation_tables(group),
+            details=details_table(group),
+        )
         output.files += _write_table(output.main, folder, "table1")
+        output.files += _write_table(output.details, folder, "table2")
         for i, table in enumerate(output.ablations):
             output.files += _write_table(table, folder, f"ablation{i + 1}")
         if figures:
@@ -105,6 +112,7 @@ def _index_markdown(report: Report) -> str:
         lines += ["", f"## {output.group.key.label}", "", to_markdown(output.main)]
         for table in output.ablations:
             lines += [to_markdown(table)]
+        lines += [to_markdown(output.details)]
         images = [p for p in output.files if p.suffix == ".png"]
         if images:
             lines += ["#### Figures", ""]
@@ -137,6 +145,13 @@ def _summary(report: Report) -> dict:
                 value = variant.metric(name)
                 entry[name] = (
                     None if value is None else {"mean": value[0], "stderr": _finite_or_none(value[1])}
+                )
+            for name in RUN_QUANTITIES:
+                detail = variant.quantity(name)
+                entry[name] = (
+                    None
+                    if detail is None
+                    else {"mean": detail[0], "stderr": _finite_or_none(detail[1]), "n": detail[2]}
                 )
             cells.append(entry)
         groups.append(

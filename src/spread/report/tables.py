@@ -1,8 +1,9 @@
-"""Table I (methods × suites × {FWT, NBT, AUC}) and the ablation tables, as Markdown and LaTeX.
+"""Table I (methods × suites × {FWT, NBT, AUC}), the ablation tables and Table II (the last
+policy's success, the fresh tasks learnt, the representation drift), as Markdown and LaTeX.
 
 A table is built once as a :class:`Table` of numeric cells, then rendered; the best value of
 each column is bold and the second underlined, in the metric's own direction (FWT and AUC
-higher is better, NBT lower is better). Numbers are percent with one decimal, as in the paper.
+higher is better, NBT lower is better). Success rates are percent with one decimal, as in the paper.
 """
 
 from __future__ import annotations
@@ -10,10 +11,28 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from spread.report.aggregate import ReportGroup, Variant, comparable_config, method_name, method_sort_key
+from spread.report.aggregate import (
+    FRESH_TASK_SUCCESS,
+    ReportGroup,
+    Variant,
+    comparable_config,
+    method_name,
+    method_sort_key,
+)
 from spread.results import METRIC_NAMES
 
-HIGHER_IS_BETTER = {"fwt": True, "nbt": False, "auc": True}
+DETAIL_NAMES = ("final", "fresh", "drift_agentview", "drift_eye_in_hand")  # Table II's, RUN_QUANTITIES'
+HIGHER_IS_BETTER = {
+    "fwt": True, "nbt": False, "auc": True,
+    "final": True, "fresh": True, "drift_agentview": False, "drift_eye_in_hand": False,
+}  # fmt: skip
+HEADERS = {
+    "fwt": "FWT", "nbt": "NBT", "auc": "AUC", "final": "final", "fresh": f"fresh ≥ {FRESH_TASK_SUCCESS}",
+    "drift_agentview": "agentview drift", "drift_eye_in_hand": "eye-in-hand drift",
+}  # fmt: skip
+LATEX_HEADERS = {"fresh": rf"fresh $\geq$ {FRESH_TASK_SUCCESS}"}
+# how a column's values print: success rates in percent, task counts and drift as they are
+FORMATS = {"fresh": "{:.1f}", "drift_agentview": "{:.2f}", "drift_eye_in_hand": "{:.2f}"}
 ARROWS = {True: "↑", False: "↓"}
 LATEX_ARROWS = {True: r"$\uparrow$", False: r"$\downarrow$"}
 
@@ -44,6 +63,9 @@ class Table:
 def _cell(variant: Variant | None, metric: str) -> Cell | None:
     if variant is None:
         return None
+    if metric in DETAIL_NAMES:
+        detail = variant.quantity(metric)
+        return None if detail is None else Cell(mean=detail[0], stderr=detail[1], n=detail[2])
     value = variant.metric(metric)
     if value is None:
         return None
@@ -67,27 +89,54 @@ def _common_n(table: Table) -> int:
     return max(ns) if ns else 0
 
 
-def main_table(group: ReportGroup) -> Table:
-    variants = group.main_variants()
-    benchmarks = group.benchmarks
+def _per_suite_table(variants: list[Variant], metrics: tuple[str, ...], benchmarks: list[str]) -> tuple:
+    """Row labels and cells: a row per variant label, a column group per benchmark."""
     labels = sorted({v.label for v in variants}, key=method_sort_key)
     cells = []
     for label in labels:
         row = []
         for benchmark in benchmarks:
             variant = next((v for v in variants if v.label == label and v.benchmark == benchmark), None)
-            row.extend(_cell(variant, metric) for metric in METRIC_NAMES)
+            row.extend(_cell(variant, metric) for metric in metrics)
         cells.append(row)
+    return labels, cells
+
+
+def main_table(group: ReportGroup) -> Table:
+    labels, cells = _per_suite_table(group.main_variants(), METRIC_NAMES, group.benchmarks)
     table = Table(
         title=f"Table I — {group.key.label}",
         caption=_caption(group, "Lifelong metrics per suite"),
-        column_groups=benchmarks,
+        column_groups=group.benchmarks,
         metrics=METRIC_NAMES,
         row_labels=labels,
         cells=cells,
     )
     rank_columns(table)
     table.notes.extend(_incomplete_notes(group.variants))
+    return table
+
+
+def details_table(group: ReportGroup) -> Table:
+    """Table II: every variant's last policy, fresh tasks and drift, beside Table I's metrics."""
+    labels, cells = _per_suite_table(group.variants, DETAIL_NAMES, group.benchmarks)
+    what = (
+        "The last policy's mean success over every task (final, %), the tasks whose own stage left "
+        f"them at {FRESH_TASK_SUCCESS:.0%} success or more (fresh), and the mean over task changes of "
+        "the L2 distance between consecutive policies' features on a fixed probe batch (drift), "
+        "for every variant"
+    )
+    table = Table(
+        title=f"Table II — {group.key.label}",
+        caption=_caption(
+            group, what, "the per-run values", "final and fresh: higher is better; drift: lower is better"
+        ),
+        column_groups=group.benchmarks,
+        metrics=DETAIL_NAMES,
+        row_labels=labels,
+        cells=cells,
+    )
+    rank_columns(table)
     return table
 
 
@@ -118,12 +167,12 @@ def ablation_row_label(variant: Variant, rows: list[Variant]) -> str:
     return f"{method_name(variant.algo)} (default{': ' + values if values else ''})"
 
 
-def _caption(group: ReportGroup, what: str) -> str:
+def _caption(group: ReportGroup, what: str, values: str = "success rates (%)", better: str = "") -> str:
+    better = better or "FWT and AUC: higher is better; NBT: lower is better"
     return (
         f"{what}. Protocol: {group.key.protocol.label}; model selection: {group.key.model_selection}; "
-        f"preset: {group.key.preset}. Mean ± standard error over seeds of success rates (%); a cell of "
-        "one seed shows its value alone. Best in bold, second underlined (FWT and AUC: higher is "
-        "better; NBT: lower is better)."
+        f"preset: {group.key.preset}. Mean ± standard error over seeds of {values}; a cell of "
+        f"one seed shows its value alone. Best in bold, second underlined ({better})."
     )
 
 
@@ -145,10 +194,14 @@ def _percent(value: float) -> str:
     return f"{100 * value:.1f}"
 
 
-def _format_cell(cell: Cell | None, common_n: int, bold, underline, spread, na: str) -> str:
+def _value(value: float, metric: str) -> str:
+    return FORMATS[metric].format(value) if metric in FORMATS else _percent(value)
+
+
+def _format_cell(cell: Cell | None, metric: str, common_n: int, bold, underline, spread, na: str) -> str:
     if cell is None:
         return na
-    mean = _percent(cell.mean)
+    mean = _value(cell.mean, metric)
     if cell.rank == 0:
         mean = bold(mean)
     elif cell.rank == 1:
@@ -156,22 +209,24 @@ def _format_cell(cell: Cell | None, common_n: int, bold, underline, spread, na: 
     if cell.n == 1:  # one seed has no spread to show; "± 0.0" would read as a measured zero
         text = mean
     else:
-        text = f"{mean} {spread(_percent(cell.stderr) if math.isfinite(cell.stderr) else 'n/a')}"
+        text = f"{mean} {spread(_value(cell.stderr, metric) if math.isfinite(cell.stderr) else 'n/a')}"
     return text if cell.n == common_n else f"{text} (n={cell.n})"
 
 
 def to_markdown(table: Table) -> str:
     common_n = _common_n(table)
     header = ["Method"] + [
-        f"{group} {metric.upper()} {ARROWS[HIGHER_IS_BETTER[metric]]}" for group, metric in table.columns
+        f"{group} {HEADERS[metric]} {ARROWS[HIGHER_IS_BETTER[metric]]}" for group, metric in table.columns
     ]
     lines = [f"### {table.title}", "", table.caption + f" Seeds per cell: {common_n} unless marked.", ""]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "|".join([":---"] + [":---:"] * len(table.columns)) + "|")
     for label, row in zip(table.row_labels, table.cells):
         rendered = [
-            _format_cell(c, common_n, lambda s: f"**{s}**", lambda s: f"<u>{s}</u>", lambda e: f"± {e}", "–")
-            for c in row
+            _format_cell(
+                c, metric, common_n, lambda s: f"**{s}**", lambda s: f"<u>{s}</u>", lambda e: f"± {e}", "–"
+            )
+            for c, (_, metric) in zip(row, table.columns)
         ]
         lines.append("| " + " | ".join([label] + rendered) + " |")
     if table.notes:
@@ -194,7 +249,10 @@ def to_latex(table: Table) -> str:
     group_header = " & ".join(
         rf"\multicolumn{{{n_metrics}}}{{c}}{{{latex_escape(g)}}}" for g in table.column_groups
     )
-    metric_header = " & ".join(f"{m.upper()} ({LATEX_ARROWS[HIGHER_IS_BETTER[m]]})" for _, m in table.columns)
+    metric_header = " & ".join(
+        f"{LATEX_HEADERS.get(m) or latex_escape(HEADERS[m])} ({LATEX_ARROWS[HIGHER_IS_BETTER[m]]})"
+        for _, m in table.columns
+    )
     lines = [
         r"% needs \usepackage{multirow,graphicx}",
         r"\begin{table*}[t]",
@@ -210,13 +268,14 @@ def to_latex(table: Table) -> str:
         rendered = [  # the paper's style: 62.0 ($\pm$ 1.0)
             _format_cell(
                 c,
+                metric,
                 common_n,
                 lambda s: rf"\textbf{{{s}}}",
                 lambda s: rf"\underline{{{s}}}",
                 lambda e: rf"($\pm$ {e})",
                 "-",
             )
-            for c in row
+            for c, (_, metric) in zip(row, table.columns)
         ]
         lines.append(f"{latex_escape(label)} & " + " & ".join(rendered) + r" \\")
     lines += [r"\hline", r"\end{tabular}%", "}", r"\end{table*}"]
