@@ -184,7 +184,8 @@ def test_training_never_imports_the_report_code():
 
 
 def test_an_archived_first_stage_is_loaded_on_a_fresh_machine(tmp_path):
-    """archive_runs --first-stages, the runs folder lost, --restore: the next method loads it."""
+    """archive_runs --first-stages, the runs folder lost, --restore into another folder (another
+    checkout, its demos recorded there again): the next method loads it."""
     from test_experiments import load_script
 
     archive_runs = load_script("archive_runs")
@@ -200,6 +201,8 @@ def test_an_archived_first_stage_is_loaded_on_a_fresh_machine(tmp_path):
     assert not list((dest / "first_stages").glob("*.lock"))
 
     shutil.rmtree(runs)
+    runs = tmp_path / "another_checkout" / "runs"
+    cache, demos, grid = runs / "first_stages", runs / "demos", runs / "tabletop_object"
     archive_runs.restore(dest, runs)
     assert (cache / snapshot.name).read_bytes() == snapshot.read_bytes()
     results = _run("er", "smoke", [], demos, grid / "er" / "default" / "seed0", cache)

@@ -61,11 +61,13 @@ def source_digest() -> str:
 
 
 def first_stage_key(config: dict, versions: dict[str, str], demo_digests: list[str]) -> str:
-    """The cache key of a run's first stage: its config without ``algo``, software versions, source,
-    and the sha256 of the demo files it learns from (re-recorded or replaced demos are other data).
-    The CPU kind is left out: a machine of another kind would train other last digits, and one
-    snapshot for all is what keeps the methods of a sweep over several machines comparable."""
-    shared = {section: value for section, value in config.items() if section != "algo"}
+    """The cache key of a run's first stage: its config without ``algo``, logging and the demos'
+    folder (their bytes are in the key: re-recorded or replaced demos are other data), software
+    versions and source. The CPU kind is left out: a machine of another kind would train other
+    last digits, and one snapshot for all is what keeps the methods of a sweep over several
+    machines (or checkouts) comparable."""
+    shared = {section: value for section, value in config.items() if section not in ("algo", "log")}
+    shared["data"] = {k: v for k, v in shared.get("data", {}).items() if k != "demo_dir"}
     software = {name: version for name, version in versions.items() if name != "cpu"}
     blob = json.dumps(
         {"config": shared, "versions": software, "source": source_digest(), "demos": demo_digests},
