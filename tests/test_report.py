@@ -544,7 +544,8 @@ def test_report_says_when_runs_that_share_a_first_stage_start_from_different_one
     # ER ran on an AVX-512 machine but loaded the snapshot Sequential trained on an AVX2 one
     er = {**er, "versions": {"cpu": "AVX512"}, "first_stage": {"key": "k", "trained_on_cpu": "AVX2"}}
     sequential = _with_first_stage(synthetic_results("sequential", 0, versions={"cpu": "AVX2"}), *stage0)
-    for results in (er, other, sequential):
+    for results, demos in ((er, "demos"), (other, "/another/checkout/runs/demos"), (sequential, "demos")):
+        results["config"] = {**results["config"], "data": {"demo_dir": demos}}  # where, not what it learns
         write_run(tmp_path / "differ", results)
     notes = build_report([tmp_path / "differ"], tmp_path / "report_differ", figures=False).notes
     assert len(notes) == 1

@@ -13,8 +13,6 @@ import json
 
 from spread.results import RunResult
 
-_NOT_TRAINING = ("algo", "log")  # config sections that do not change what the first stage learns
-
 
 def _shares_first_stage(run: RunResult) -> bool:
     from spread.algos import build_method
@@ -28,12 +26,12 @@ def _shares_first_stage(run: RunResult) -> bool:
 
 
 def _training_config(run: RunResult) -> dict:
-    """The config sections that decide the first stage, with today's defaults for keys added since
-    (a config of other code: as written)."""
+    """What of the config decides the first stage (the cache key's part), with today's defaults for
+    keys added since (a config of other code: as written)."""
+    from spread.training.first_stage import first_stage_config
     from spread.training.run_folder import with_defaults
 
-    training = {k: v for k, v in run.config.items() if k not in _NOT_TRAINING}
-    return {k: v for k, v in with_defaults(training).items() if k not in _NOT_TRAINING}
+    return first_stage_config(with_defaults(first_stage_config(run.config)))
 
 
 def _trained_on(run: RunResult) -> str:

@@ -60,14 +60,20 @@ def source_digest() -> str:
     return tree_source_digest(Path(spread.__file__).parent)
 
 
-def first_stage_key(config: dict, versions: dict[str, str], demo_digests: list[str]) -> str:
-    """The cache key of a run's first stage: its config without ``algo``, logging and the demos'
-    folder (their bytes are in the key: re-recorded or replaced demos are other data), software
-    versions and source. The CPU kind is left out: a machine of another kind would train other
-    last digits, and one snapshot for all is what keeps the methods of a sweep over several
-    machines (or checkouts) comparable."""
+def first_stage_config(config: dict) -> dict:
+    """The part of a run's config that decides what its first stage learns: all but ``algo``,
+    logging and the demos' folder (where the demos are, not what they hold)."""
     shared = {section: value for section, value in config.items() if section not in ("algo", "log")}
     shared["data"] = {k: v for k, v in shared.get("data", {}).items() if k != "demo_dir"}
+    return shared
+
+
+def first_stage_key(config: dict, versions: dict[str, str], demo_digests: list[str]) -> str:
+    """The cache key of a run's first stage: ``first_stage_config``, the demo files' sha256
+    (re-recorded or replaced demos are other data), software versions and source. The CPU kind is
+    left out: a machine of another kind would train other last digits, and one snapshot for all is
+    what keeps the methods of a sweep over several machines (or checkouts) comparable."""
+    shared = first_stage_config(config)
     software = {name: version for name, version in versions.items() if name != "cpu"}
     blob = json.dumps(
         {"config": shared, "versions": software, "source": source_digest(), "demos": demo_digests},
