@@ -568,29 +568,55 @@ ABLATED = (
 )  # fmt: skip
 
 
-@pytest.mark.parametrize(
-    "phases, runs",
-    [
-        ("1 2", [("0", "algo.distill_on=replay algo.lambda_image=0.0001"), ("0", "algo.lambda_image=0 "),
-                 ("1", "algo.feature_reduction=mean algo.lambda_image=0.005"), ("1", "default")]),
-        ("3", [("0", f"algo.feature_reduction=mean {change}") for change in ABLATED]),
-    ],
-)  # fmt: skip
-def test_long_ablations_runs_each_variant_once(tmp_path, phases, runs):
-    """The script's plan, with `spread` replaced by a recorder (the runs themselves are grid22's)."""
+def _recorded_sweeps(tmp_path, script: str, **env_vars) -> list[str]:
+    """Run an experiments/ grid script with `spread` replaced by a recorder; its sweep calls."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
     bin_dir.mkdir()
     (bin_dir / "spread").write_text(FAKE_SPREAD)
     (bin_dir / "spread").chmod(0o755)
     path = f"{bin_dir}:{Path(sys.executable).parent}:{os.environ['PATH']}"  # python: this one
-    env = {**os.environ, "PATH": path, "SPREAD_CALLS": str(calls), "PHASES": phases, "ARCHIVE_EVERY": "0.1"}
+    env = {**os.environ, "PATH": path, "SPREAD_CALLS": str(calls), "ARCHIVE_EVERY": "0.1", **env_vars}
     folders = [str(tmp_path / "runs"), str(tmp_path / "archive")]
-    command = ["bash", str(EXPERIMENTS / "long_ablations.sh"), *folders]
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        ["bash", str(EXPERIMENTS / script), *folders], env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr
-    sweeps = sorted(line for line in calls.read_text().splitlines() if line.startswith("sweep"))
-    assert len(sweeps) == len(runs)
-    for seed, variant in runs:
-        assert sum(f"--seeds {seed} " in s and variant in s for s in sweeps) == 1, (seed, variant)
-    assert all("--benchmarks tabletop_spatial" in s and "--preset long" in s for s in sweeps)
     assert calls.read_text().splitlines()[-1].startswith("report ")
+    return sorted(line for line in calls.read_text().splitlines() if line.startswith("sweep"))
+
+
+GRID_SPREAD = "algo.feature_reduction=mean algo.lambda_image=0.005"
+
+
+@pytest.mark.parametrize(
+    "phases, runs",
+    [
+        ("reference", [("spread", GRID_SPREAD), ("er", "default")]),
+        ("scale", [("spread", "replay algo.lambda_image=0.0001"), ("spread", "replay algo.lambda_image=0 ")]),
+        ("parts rank top", [("spread", f"algo.feature_reduction=mean {change}") for change in ABLATED]),
+    ],
+)  # fmt: skip
+def test_long_ablations_runs_each_variant_once(tmp_path, phases, runs):
+    """The script's plan (the runs themselves are docs/results/ablations22's), seed 0 throughout."""
+    sweeps = _recorded_sweeps(tmp_path, "long_ablations.sh", PHASES=phases)
+    assert len(sweeps) == len(runs)
+    for algo, variant in runs:
+        assert sum(f"--algos {algo} " in s and variant in s for s in sweeps) == 1, (algo, variant)
+    assert all("--benchmarks tabletop_spatial" in s and "--seeds 0 " in s for s in sweeps)
+    assert all("--preset long" in s and "--out " + str(tmp_path / "runs") in s for s in sweeps)
+
+
+def test_long_ablations_refuses_an_unknown_phase(tmp_path):
+    env = {**os.environ, "PHASES": "reference ranks"}
+    command = ["bash", str(EXPERIMENTS / "long_ablations.sh"), str(tmp_path / "runs"), str(tmp_path / "a")]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "unknown phase 'ranks'" in result.stderr
+
+
+def test_long_grid_runs_a_chosen_seed_suite_and_pair(tmp_path):
+    """The second seed of docs/findings.md: SPREAD and ER on tabletop_spatial, seed 1."""
+    sweeps = _recorded_sweeps(tmp_path, "long_grid.sh", SEEDS="1", SUITES="tabletop_spatial", PAIRS="1")
+    assert len(sweeps) == 2
+    assert all("--benchmarks tabletop_spatial --seeds 1 --preset long" in s for s in sweeps)
+    assert sum("--algos spread" in s and GRID_SPREAD in s for s in sweeps) == 1
+    assert sum("--algos er --variant default" in s for s in sweeps) == 1
