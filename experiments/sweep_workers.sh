@@ -4,13 +4,13 @@
 archive() { python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --first-stages > /dev/null || true; }
 
 # wait_pair PID_A PID_B: archive every ARCHIVE_EVERY seconds (5 minutes) until both workers end,
-# then once more; fails when a worker was stopped by a signal (exit >= 128), so a stopped grid does
-# not go on
+# then once more; looks every 5 seconds, so the next pair starts when this one ends; fails when a
+# worker was stopped by a signal (exit >= 128), so a stopped grid does not go on
 wait_pair() {
-  local a=$1 b=$2
+  local a=$1 b=$2 archived=$SECONDS
   while kill -0 "$a" 2>/dev/null || kill -0 "$b" 2>/dev/null; do
-    sleep "${ARCHIVE_EVERY:-300}"
-    archive
+    sleep 5
+    if (( SECONDS - archived >= ${ARCHIVE_EVERY:-300} )); then archive; archived=$SECONDS; fi
   done
   local ra=0 rb=0
   wait "$a" || ra=$?

@@ -575,7 +575,7 @@ def _recorded_sweeps(tmp_path, script: str, **env_vars) -> list[str]:
     (bin_dir / "spread").write_text(FAKE_SPREAD)
     (bin_dir / "spread").chmod(0o755)
     path = f"{bin_dir}:{Path(sys.executable).parent}:{os.environ['PATH']}"  # python: this one
-    env = {**os.environ, "PATH": path, "SPREAD_CALLS": str(calls), "ARCHIVE_EVERY": "0.1", **env_vars}
+    env = {**os.environ, "PATH": path, "SPREAD_CALLS": str(calls), "ARCHIVE_EVERY": "0", **env_vars}
     folders = [str(tmp_path / "runs"), str(tmp_path / "archive")]
     result = subprocess.run(
         ["bash", str(EXPERIMENTS / script), *folders], env=env, capture_output=True, text=True, timeout=300
@@ -620,3 +620,22 @@ def test_long_grid_runs_a_chosen_seed_suite_and_pair(tmp_path):
     assert all("--benchmarks tabletop_spatial --seeds 1 --preset long" in s for s in sweeps)
     assert sum("--algos spread" in s and GRID_SPREAD in s for s in sweeps) == 1
     assert sum("--algos er --variant default" in s for s in sweeps) == 1
+
+
+def test_wait_pair_returns_when_the_workers_end_and_fails_on_a_signal(tmp_path):
+    """The grid scripts' pair wait: the next pair starts when this one ends, not at the next archive
+    time, and a worker stopped by a signal stops the grid."""
+    script = f"""
+        OUT={tmp_path} ARCHIVE={tmp_path} HERE={tmp_path}
+        source {EXPERIMENTS / "sweep_workers.sh"}
+        archive() {{ echo archived; }}
+        (sleep 1) & a=$!; (exit 0) & b=$!
+        ARCHIVE_EVERY=3600 wait_pair $a $b; echo "done $? after $SECONDS s"
+        (sleep 1; kill -TERM $BASHPID) & a=$!; (exit 0) & b=$!
+        wait_pair $a $b; echo "stopped $?"
+    """
+    result = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60)
+    lines = result.stdout.split()
+    done_after = int(result.stdout.split("done 0 after ")[1].split()[0])
+    assert done_after <= 10 and "stopped 1" in result.stdout
+    assert lines.count("archived") == 2  # once after each pair: never on the hour-long interval
