@@ -12,7 +12,7 @@
 #            docs/findings.md is SEEDS=1 SUITES=tabletop_spatial PAIRS=1
 # DISTILL: the distillation settings M2Distill and SPREAD share (the same rule for both, so the
 # comparison is fair): distillation on the replayed windows (docs/results/diag23) with the feature
-# terms per element, which the 10-task calibration on tabletop_spatial chose (docs/findings.md §2.1).
+# terms per element, which the 10-task calibration on tabletop_spatial chose (docs/findings.md §2.3).
 # The `long` preset now defaults to the same; the keys stay explicit so the run folders keep their names.
 # Cost, measured in docs/training.md ("The 10-task grid"). Rerun the same command to resume:
 # finished runs (here or in ARCHIVE) are skipped, an interrupted one resumes from its checkpoint.
