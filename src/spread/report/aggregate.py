@@ -39,6 +39,9 @@ ABLATION_FAMILIES: dict[str, Callable[[str], bool]] = {
 }
 
 
+FRESH_TASK_SUCCESS = 0.5  # a task counts as learnt fresh at this success in its own stage
+
+
 def _final_success(run: RunResult) -> float | None:
     last = run.success_matrix[-1] if run.success_matrix else []
     return float(np.mean(last)) if last and all(v is not None for v in last) else None
@@ -62,7 +65,6 @@ def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
 # What a run's lifelong metrics leave out: how good its last policy is on every task, how many
 # tasks it learnt when they were fresh, and how far its features moved from one task to the next
 # (the mean over task changes of results.json's drift, on its fixed probe batch).
-FRESH_TASK_SUCCESS = 0.5
 RUN_QUANTITIES: dict[str, Callable[[RunResult], float | None]] = {
     "final": _final_success,
     "fresh": _fresh_tasks,
