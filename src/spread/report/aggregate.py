@@ -34,42 +34,9 @@ ABLATION_FAMILIES: dict[str, Callable[[str], bool]] = {
     "rank": lambda key: key == "rank" or key.endswith("_rank"),
     "top fraction": lambda key: "top_fraction" in key or "top_frac" in key,
     "loss components": lambda key: key.startswith("lambda") or key.endswith("_weight") or key == "weight",
-    # how the terms are scaled: their reduction, with or without new weights
+    # how the terms are scaled: their reduction, with or without new weights (checked after "loss
+    # components", so a change of weights alone stays there)
     "distillation scale": lambda key: key.endswith("_reduction") or key.startswith("lambda"),
-}
-
-
-FRESH_TASK_SUCCESS = 0.5  # a task counts as learnt fresh at this success in its own stage
-
-
-def _final_success(run: RunResult) -> float | None:
-    last = run.success_matrix[-1] if run.success_matrix else []
-    return float(np.mean(last)) if last and all(v is not None for v in last) else None
-
-
-def _fresh_tasks(run: RunResult) -> float | None:
-    diagonal = [row[k] if k < len(row) else None for k, row in enumerate(run.success_matrix)]
-    if not diagonal or any(v is None for v in diagonal):
-        return None
-    return float(sum(v >= FRESH_TASK_SUCCESS for v in diagonal))
-
-
-def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
-    def mean_drift(run: RunResult) -> float | None:
-        values = run.drift.get(modality) or []
-        return float(np.mean(values)) if values else None
-
-    return mean_drift
-
-
-# What a run's lifelong metrics leave out: how good its last policy is on every task, how many
-# tasks it learnt when they were fresh, and how far its features moved from one task to the next
-# (the mean over task changes of results.json's drift, on its fixed probe batch).
-RUN_QUANTITIES: dict[str, Callable[[RunResult], float | None]] = {
-    "final": _final_success,
-    "fresh": _fresh_tasks,
-    "drift_agentview": _mean_drift("agentview"),
-    "drift_eye_in_hand": _mean_drift("eye_in_hand"),
 }
 
 
@@ -416,6 +383,38 @@ def seen_success_per_step(run: RunResult) -> np.ndarray:
     """After each step τ, the mean success over the tasks seen so far: mean_{k≤τ} c[τ, k]."""
     mat = _matrix(run)
     return np.array([mat[tau, : tau + 1].mean() for tau in range(mat.shape[0])])
+
+
+FRESH_TASK_SUCCESS = 0.5  # a task counts as learnt fresh at this success in its own stage
+
+
+def _final_success(run: RunResult) -> float | None:
+    final = seen_success_per_step(run)[-1] if run.success_matrix else np.nan
+    return float(final) if np.isfinite(final) else None
+
+
+def _fresh_tasks(run: RunResult) -> float | None:
+    diagonal = np.diag(_matrix(run)) if run.success_matrix else np.array([np.nan])
+    return float((diagonal >= FRESH_TASK_SUCCESS).sum()) if np.isfinite(diagonal).all() else None
+
+
+def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
+    def mean_drift(run: RunResult) -> float | None:
+        values = run.drift.get(modality) or []
+        return float(np.mean(values)) if values else None
+
+    return mean_drift
+
+
+# What a run's lifelong metrics leave out: how good its last policy is on every task, how many
+# tasks it learnt when they were fresh, and how far its features moved from one task to the next
+# (the mean over task changes of results.json's drift, on its fixed probe batch).
+RUN_QUANTITIES: dict[str, Callable[[RunResult], float | None]] = {
+    "final": _final_success,
+    "fresh": _fresh_tasks,
+    "drift_agentview": _mean_drift("agentview"),
+    "drift_eye_in_hand": _mean_drift("eye_in_hand"),
+}
 
 
 def forgetting_per_step(run: RunResult) -> np.ndarray:
