@@ -26,6 +26,12 @@ HERE="$(cd "$(dirname "$0")" && pwd)"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 read -r -a SUITES <<< "${SUITES:-tabletop_spatial tabletop_object tabletop_goal}"
 PAIRS="${PAIRS:-1 2}"
+for pair_number in $PAIRS; do   # a typo would otherwise run nothing and only print the report
+  case "$pair_number" in
+    1 | 2) ;;
+    *) echo "long_grid.sh: unknown pair '$pair_number' (1 = SPREAD and ER, 2 = M2Distill and Sequential)" >&2; exit 2 ;;
+  esac
+done
 
 mkdir -p "$OUT" "$ARCHIVE"
 python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: skip what is archived, resume what was running

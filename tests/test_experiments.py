@@ -606,13 +606,6 @@ def test_long_ablations_runs_each_variant_once(tmp_path, phases, runs):
     assert all("--preset long" in s and "--out " + str(tmp_path / "runs") in s for s in sweeps)
 
 
-def test_long_ablations_refuses_an_unknown_phase(tmp_path):
-    env = {**os.environ, "PHASES": "reference ranks"}
-    command = ["bash", str(EXPERIMENTS / "long_ablations.sh"), str(tmp_path / "runs"), str(tmp_path / "a")]
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "unknown phase 'ranks'" in result.stderr
-
-
 def test_long_grid_runs_a_chosen_seed_suite_and_pair(tmp_path):
     """The second seed of docs/findings.md: SPREAD and ER on tabletop_spatial, seed 1."""
     sweeps = _recorded_sweeps(tmp_path, "long_grid.sh", SEEDS="1", SUITES="tabletop_spatial", PAIRS="1")
@@ -620,6 +613,20 @@ def test_long_grid_runs_a_chosen_seed_suite_and_pair(tmp_path):
     assert all("--benchmarks tabletop_spatial --seeds 1 --preset long" in s for s in sweeps)
     assert sum("--algos spread" in s and GRID_SPREAD in s for s in sweeps) == 1
     assert sum("--algos er --variant default" in s for s in sweeps) == 1
+
+
+@pytest.mark.parametrize("script, variable, value, message", [
+    ("long_ablations.sh", "PHASES", "reference ranks", "unknown phase 'ranks'"),
+    ("long_grid.sh", "PAIRS", "1 3", "unknown pair '3'"),
+])  # fmt: skip
+def test_grid_scripts_refuse_an_unknown_plan_entry_before_running_anything(
+    tmp_path, script, variable, value, message
+):
+    env = {**os.environ, variable: value}
+    command = ["bash", str(EXPERIMENTS / script), str(tmp_path / "runs"), str(tmp_path / "a")]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and message in result.stderr
+    assert not (tmp_path / "runs").exists()  # refused before the first folder is made
 
 
 def test_wait_pair_returns_when_the_workers_end_and_fails_on_a_signal(tmp_path):
