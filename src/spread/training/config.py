@@ -244,8 +244,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_QUICK,
         "protocol.n_tasks": 0,
         "algo.n_memories": 500,
-        # distil the old policy on old windows, the feature terms per element: on the 10-task
-        # stream, Eq. 2 summed (LIBERO's whole batch) stopped fresh tasks (docs/findings.md)
+        # distil on the replayed windows only, the feature terms per element: on the 10-task
+        # stream Eq. 2 summed stopped fresh tasks, and on the whole batch the text term held a
+        # new instruction where the one-task teacher put the old one (docs/findings.md)
         "algo.distill_on": "replay",
         "algo.feature_reduction": "mean",
         "train.first_stage_epochs": 25,
