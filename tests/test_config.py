@@ -67,12 +67,12 @@ def test_bad_values_are_refused_with_the_key_named(override, message):
 
 
 def test_rank_above_feature_size_and_task_counts():
-    cfg = resolve_config("tabletop_object", "spread", "paper", overrides=["algo.rank=65"])
+    cfg = resolve_config("tabletop_object", "spread", preset="paper", overrides=["algo.rank=65"])
     with pytest.raises(
         ConfigError, match=r"algo.rank=65 is above the policy's feature size 64; valid range \[0, 64\]"
     ):
         validate(cfg, feature_dim=64)
-    validate(resolve_config("tabletop_object", "spread", "paper"), feature_dim=64)
+    validate(resolve_config("tabletop_object", "spread", preset="paper"), feature_dim=64)
     cfg = resolve_config("tabletop_object", "er", overrides=["protocol.n_tasks=12"])
     with pytest.raises(ConfigError, match="protocol.n_tasks=12 exceeds"):
         validate(cfg, n_benchmark_tasks=10)
@@ -130,3 +130,25 @@ def test_round_trip_through_json_and_locked_sections():
     assert again == cfg
     with pytest.raises(ConfigError, match="unknown config key algo.bogus"):
         from_dict({"algo": {"bogus": 1}})
+
+
+def test_memory_follows_each_methods_source_under_paper_and_is_one_on_the_cpu_presets():
+    # paper: ER and M2Distill as LIBERO's ER (the first windows), SPREAD as its paper ("uniformly
+    # sampled"); the CPU presets give every method LIBERO's memory, so runs differ by method only
+    memory = lambda preset, algo: resolve_config("tabletop_object", algo, preset=preset).algo.memory_selection  # noqa: E731
+    assert [memory("paper", a) for a in ("er", "m2distill", "spread")] == ["first", "first", "uniform"]
+    for preset in ("quick", "long", "libero-cpu"):
+        assert {memory(preset, a) for a in ("er", "m2distill", "spread")} == {"first"}, preset
+        assert resolve_config("tabletop_object", "spread", preset=preset).algo.rank == 48, preset
+    override = ["algo.memory_selection=uniform"]
+    uniform = resolve_config("tabletop_object", "spread", preset="long", overrides=override)
+    assert uniform.algo.memory_selection == "uniform"
+
+
+def test_long_preset_curves_have_at_least_three_evaluated_epochs_after_the_zero_shot():
+    from spread.training.schedule import is_eval_epoch
+
+    cfg = resolve_config("tabletop_object", "spread", preset="long")
+    n_epochs = cfg.train.n_epochs
+    epochs = [e for e in range(n_epochs + 1) if is_eval_epoch(e, n_epochs, cfg.eval.every)]
+    assert epochs[0] == 0 and len(epochs) >= 4, epochs

@@ -284,3 +284,51 @@ def test_color_jitter_config_key_is_checked():
         resolve_config("tabletop_object", "spread", overrides=["train.color_jitter=bogus"])
     with pytest.raises(ValueError, match="color_jitter='bogus'"):
         Augmenter(0, color_jitter="bogus")
+
+
+def _robomimic_windows(demos: list[np.ndarray], seq_len: int) -> list[np.ndarray]:
+    """robomimic's SequenceDataset as LIBERO configures it, written out independently: demos in
+    numeric order, one window per step, padded with the demo's last step."""
+    windows = []
+    for steps in demos:
+        for start in range(len(steps)):
+            rows = [min(start + j, len(steps) - 1) for j in range(seq_len)]
+            windows.append(steps[rows])
+    return windows
+
+
+def test_first_memory_is_libero_truncated_sequence_dataset(tmp_path):
+    # LIBERO's ER keeps TruncatedSequenceDataset(dataset, n_memories): the first n windows of the
+    # task's SequenceDataset, whose demos robomimic sorts by number (demo_2 before demo_10)
+    import h5py
+
+    lengths = {f"demo_{i}": 3 + (i * 7) % 5 for i in range(12)}
+    path = tmp_path / "task_demo.hdf5"
+    with h5py.File(path, "w") as handle:
+        data = handle.create_group("data")
+        data.attrs["language"] = "pick it up"
+        written = ["demo_10", "demo_2", "demo_0", "demo_11", "demo_1"] + [f"demo_{i}" for i in range(3, 10)]
+        for name in written:
+            number, length = int(name.split("_")[1]), lengths[name]
+            code = (100 * number + np.arange(length, dtype=np.float32))[:, None]  # (demo, step) in one number
+            group = data.create_group(name)
+            group["actions"] = np.repeat(code, 7, axis=1)
+            obs = group.create_group("obs")
+            obs["joint_states"] = np.repeat(code, 7, axis=1)
+            obs["gripper_states"] = np.repeat(code, 2, axis=1)
+            image = np.zeros((length, 4, 4, 3), dtype=np.uint8)
+            obs["agentview_rgb"] = image
+            obs["eye_in_hand_rgb"] = image
+    in_order = [np.full(lengths[f"demo_{i}"], 100 * i) + np.arange(lengths[f"demo_{i}"]) for i in range(12)]
+    n_memories, seq_len = 23, 4  # spans several demos and ends inside one
+    expected = np.stack(_robomimic_windows(in_order, seq_len)[:n_memories])
+
+    dataset = SequenceDataset.from_file(path, torch.zeros(3), seq_len=seq_len)
+    memory = ReplayMemory(n_memories=n_memories, mode="first", batch_size=n_memories, seed=5)
+    chosen = memory.add_task(dataset, task_position=3)
+    assert chosen.tolist() == list(range(n_memories))
+    remembered = dataset.gather(chosen)["actions"][:, :, 0].numpy()
+    np.testing.assert_array_equal(remembered, expected)
+    # a replay batch is drawn from exactly those windows, each once per permutation cycle
+    drawn = memory.sample()["actions"][:, :, 0].numpy()
+    assert sorted(map(tuple, drawn)) == sorted(map(tuple, expected))

@@ -615,9 +615,31 @@ def test_long_grid_runs_a_chosen_seed_suite_and_pair(tmp_path):
     assert sum("--algos er --variant default" in s for s in sweeps) == 1
 
 
+@pytest.mark.parametrize(
+    "phases, expected",
+    [  # (algo, variant, seed): every worker runs the three suites at one seed
+        ("primary", [(a, "default", s) for s in (10, 11, 12) for a in ("spread", "er")]),
+        ("uniform", [(a, "algo.memory_selection=uniform", s) for s in (10, 11) for a in ("spread", "er")]),
+        ("m2distill", [("m2distill", "default", 10)]),
+    ],
+)
+def test_paired37_runs_the_preregistered_blocks(tmp_path, phases, expected):
+    """Issue 37's plan: new seeds 10-12, `long`, the three suites in one sweep per worker."""
+    sweeps = _recorded_sweeps(tmp_path, "paired37.sh", PHASES=phases)
+    got = sorted(
+        (s.split("--algos ")[1].split()[0], s.split("--variant ")[1].split(" --override")[0],
+         int(s.split("--seeds ")[1].split()[0]))
+        for s in sweeps
+    )  # fmt: skip
+    assert got == sorted(expected)
+    suites = "--benchmarks tabletop_spatial tabletop_object tabletop_goal --seeds"
+    assert all(suites in s and "--preset long" in s for s in sweeps)
+
+
 @pytest.mark.parametrize("script, variable, value, message", [
     ("long_ablations.sh", "PHASES", "reference ranks", "unknown phase 'ranks'"),
     ("long_grid.sh", "PAIRS", "1 3", "unknown pair '3'"),
+    ("paired37.sh", "PHASES", "primary libero", "unknown phase 'libero'"),
 ])  # fmt: skip
 def test_grid_scripts_refuse_an_unknown_plan_entry_before_running_anything(
     tmp_path, script, variable, value, message

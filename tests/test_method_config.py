@@ -134,7 +134,7 @@ def test_algo_config_is_every_group_flat_with_the_previous_defaults():
     defaults = {
         "name": "sequential",
         "n_memories": 1000,
-        "memory_selection": "uniform",
+        "memory_selection": "first",
         "replay_batch_size": 32,
         "ewc_lambda": 50000.0,
         "ewc_gamma": 0.9,

@@ -49,7 +49,10 @@ class ReplaySettings:
 
     n_memories: int = setting(1000, "sequences remembered per old task (paper ER: 1000)", min=0)
     memory_selection: MemorySelection = setting(
-        "uniform", "which windows of a task are remembered: uniform (paper, seeded) or first (LIBERO)"
+        "first",
+        "which windows of a task are remembered: first = the first n in demo order (LIBERO's ER, "
+        "TruncatedSequenceDataset; paper preset's ER and M2Distill) or uniform = n drawn at random, "
+        "seeded (the SPREAD paper's 'uniformly sampled' exemplars; paper preset's SPREAD)",
     )
     replay_batch_size: int = setting(
         32, "remembered windows concatenated to every batch, as LIBERO does", min=1

@@ -214,8 +214,9 @@ _QUICK: dict[str, Any] = {
     "policy.size": "small",
     "policy.eval_noise": "low",  # robomimic's low-noise evaluation
     "policy.text_norm": "suite",  # left/right-of-the-plate embed 0.997 alike
-    "algo.rank": 24,
     "algo.n_memories": 200,
+    # one memory for every method, LIBERO's, so that a comparison is of methods, not of memories
+    "algo.memory_selection": "first",
     # the paper's OBJECT weights on every suite: its SPATIAL / GOAL ones were tuned on LIBERO's features
     "algo.lambda_policy": PAPER_WEIGHTS["object"][0],
     "algo.lambda_image": PAPER_WEIGHTS["object"][1],
@@ -251,6 +252,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "algo.feature_reduction": "mean",
         "train.first_stage_epochs": 25,
         "train.n_epochs": 5,
+        # per-task curves at epochs 0, 2, 4, 5 (at eval.every 5 only 0 and 5: FWT near half of
+        # c_kk, and model selection a choice between the zero-shot and the final policy)
+        "eval.every": 2,
     },
     # real LIBERO on a 2-core laptop CPU: 64 px (rendering costs the same at any size, the policy
     # 2.5x more per step than at 32 px), 3 tasks, evaluation cut to what 3 hours allow
@@ -294,6 +298,9 @@ PRESET_NAMES = tuple(PRESETS)
 # per method, under every preset
 METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
     "multitask": {"eval.keep": "last"},  # LIBERO's multitask.yaml: no model selection
+    # the SPREAD paper's D^k-hat, "memory exemplars uniformly sampled from previously learned
+    # tasks"; ER and M2Distill keep LIBERO's first windows (the CPU presets give all one memory)
+    "spread": {"algo.memory_selection": "uniform"},
 }
 
 
