@@ -591,3 +591,71 @@ def test_saved_policy_evaluations_sit_beside_the_success_matrix(tmp_path: Path) 
     partial = "eval_partial.json: still running (stage 3, 1 task(s) so far); left out"
     assert any(partial in note for note in report.notes)
     assert any("eval_cut.json: not a readable eval.json" in note for note in report.notes)
+
+
+def _paired_root(tmp_path: Path) -> tuple[Path, dict]:
+    """ER and SPREAD from one first stage (its cache key) per block; returns the root and the AUC of
+    each (algo, benchmark, seed)."""
+    root, auc = tmp_path / "runs", {}
+    for benchmark in ("tabletop_object", "tabletop_goal"):
+        for seed in (10, 11, 12):
+            for algo in ("er", "spread"):
+                results = synthetic_results(algo, seed, benchmark, first_stage={"key": f"{benchmark}/{seed}"})
+                auc[algo, benchmark, seed] = results["metrics"]["auc"]
+                write_run(root, results)
+    # ER alone on a block: nothing to pair it with
+    write_run(root, synthetic_results("er", 13, "tabletop_goal", first_stage={"key": "goal/13"}))
+    return root, auc
+
+
+def test_paired_differences_interval_and_sign_flip_p_match_a_reference(tmp_path: Path) -> None:
+    from spread.report.paired import paired_comparisons
+
+    root, auc = _paired_root(tmp_path)
+    (group,) = group_runs(load_runs([root]).runs, default_config)
+    (comparison,) = paired_comparisons(group)
+    assert (comparison.a, comparison.b) == ("SPREAD", "ER")  # the later method minus the earlier
+    d = np.array([100 * (auc["spread", b, s] - auc["er", b, s])
+                  for b in ("tabletop_goal", "tabletop_object") for s in (10, 11, 12)])  # fmt: skip
+    stat = comparison.stats["auc"]
+    assert comparison.blocks == [
+        f"{b} seed {s}" for b in ("tabletop_goal", "tabletop_object") for s in (10, 11, 12)
+    ]
+    np.testing.assert_allclose(stat.differences, d)
+    half = 2.570582 * d.std(ddof=1) / math.sqrt(6)  # t(0.975, 5), from a printed table
+    np.testing.assert_allclose(stat.interval, (d.mean() - half, d.mean() + half), rtol=1e-4)
+    flips = [abs(sum(x if (mask >> i) & 1 else -x for i, x in enumerate(d))) / 6 for mask in range(64)]
+    assert stat.p == pytest.approx(np.mean([f >= abs(d.mean()) - 1e-12 for f in flips]))
+    assert set(comparison.stats) == {"auc", "nbt", "fwt", "final", "fresh"}
+
+
+def test_runs_of_other_first_stages_are_not_paired(tmp_path: Path) -> None:
+    from spread.report.paired import paired_comparisons
+
+    root = tmp_path / "runs"
+    for seed in (10, 11):  # no cache key (older runs): paired by config, seed and first-stage results
+        er, spread = synthetic_results("er", seed), synthetic_results("spread", seed)
+        spread["success_matrix"][0][0], spread["curves"][0] = er["success_matrix"][0][0], er["curves"][0]
+        write_run(root, er)
+        write_run(root, spread)
+    (group,) = group_runs(load_runs([root]).runs, default_config)
+    (comparison,) = paired_comparisons(group)
+    assert len(comparison.blocks) == 2
+    write_run(root, synthetic_results("er", 12))  # seed 12: the two runs learnt their own first stages
+    write_run(root, synthetic_results("spread", 12))
+    (group,) = group_runs(load_runs([root]).runs, default_config)
+    (comparison,) = paired_comparisons(group)
+    assert comparison.blocks == ["tabletop_object seed 10", "tabletop_object seed 11"]
+
+
+def test_report_writes_the_paired_table_figure_and_summary(tmp_path: Path) -> None:
+    root, _ = _paired_root(tmp_path)
+    report = build_report([root], tmp_path / "report", default_config=default_config)
+    text = report.index.read_text()
+    assert "Paired differences over shared first stages" in text and "| SPREAD − ER | 6 |" in text
+    assert (tmp_path / "report" / "figures" / "paired_auc.png").exists()
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    (paired,) = summary["groups"][0]["paired"]
+    assert (
+        paired["auc"]["n"] == 6 and len(paired["auc"]["ci95"]) == 2 and 0 < paired["auc"]["p_sign_flip"] <= 1
+    )

@@ -10,8 +10,9 @@ from pathlib import Path
 
 from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, group_runs
 from spread.report.evaluations import evaluations_section
-from spread.report.figures import group_figures
+from spread.report.figures import group_figures, paired_figure
 from spread.report.first_stages import first_stage_notes
+from spread.report.paired import PairedComparison, paired_comparisons, paired_markdown, paired_summary
 from spread.report.runs import LoadedRuns, load_runs
 from spread.report.tables import Table, ablation_tables, details_table, main_table, to_latex, to_markdown
 from spread.results import ResultsError
@@ -23,6 +24,7 @@ class GroupOutput:
     main: Table
     ablations: list[Table]
     details: Table  # Table II
+    paired: list[PairedComparison] = field(default_factory=list)  # over shared first stages
     files: list[Path] = field(default_factory=list)
 
 
@@ -70,13 +72,20 @@ def build_report(
             main=main_table(group),
             ablations=ablation_tables(group),
             details=details_table(group),
+            paired=paired_comparisons(group),
         )
         output.files += _write_table(output.main, folder, "table1")
         output.files += _write_table(output.details, folder, "table2")
         for i, table in enumerate(output.ablations):
             output.files += _write_table(table, folder, f"ablation{i + 1}")
+        if output.paired:
+            paired = folder / "paired.md"
+            paired.parent.mkdir(parents=True, exist_ok=True)
+            paired.write_text("\n".join(paired_markdown(output.paired)))
+            output.files.append(paired)
         if figures:
             output.files += group_figures(group, folder / "figures")
+            output.files += paired_figure(group, output.paired, folder / "figures")
         outputs.append(output)
 
     report = Report(out_dir=out_dir, groups=outputs, skipped=loaded.skipped, index=out_dir / "report.md")
@@ -113,6 +122,7 @@ def _index_markdown(report: Report) -> str:
         for table in output.ablations:
             lines += [to_markdown(table)]
         lines += [to_markdown(output.details)]
+        lines += paired_markdown(output.paired)
         images = [p for p in output.files if p.suffix == ".png"]
         if images:
             lines += ["#### Figures", ""]
@@ -160,6 +170,7 @@ def _summary(report: Report) -> dict:
                 "model_selection": key.model_selection,
                 "preset": key.preset,
                 "variants": cells,
+                "paired": paired_summary(output.paired),
                 "files": [str(p.relative_to(report.out_dir)) for p in output.files],
             }
         )

@@ -7,6 +7,7 @@ units, and has a legend; values are percent. Curves are the mean over seeds with
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -28,6 +29,7 @@ from spread.report.aggregate import (  # noqa: E402
     per_task_metric,
     seen_success_per_step,
 )
+from spread.report.paired import PairedComparison  # noqa: E402
 from spread.report.tables import ablation_row_label  # noqa: E402
 from spread.results import METRIC_NAMES, RunResult  # noqa: E402
 
@@ -358,6 +360,39 @@ def audit_figure(run: RunResult, out_dir: Path) -> list[Path]:
         fontsize=10,
     )
     return _save(fig, out_dir, f"audit_{run.benchmark}_{run.algo}_seed{run.seed}")
+
+
+def paired_figure(group: ReportGroup, comparisons: list[PairedComparison], out_dir: Path) -> list[Path]:
+    """One point per block for each paired comparison's AUC difference, with its mean and 95 %
+    t-interval: the spread between blocks is what the interval is made of."""
+    shown = [c for c in comparisons if "auc" in c.stats]
+    if not shown:
+        return []
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(shown), 4.2))
+    suites = sorted({block.rsplit(" seed ", 1)[0] for c in shown for block in c.blocks})
+    markers, labelled = dict(zip(suites, "osD^v<>")), set()
+    for x, comparison in enumerate(shown):
+        stat = comparison.stats["auc"]
+        for offset, (block, value) in enumerate(zip(comparison.blocks, stat.differences)):
+            suite = block.rsplit(" seed ", 1)[0]
+            jitter = (offset - (stat.n - 1) / 2) * min(0.05, 0.5 / stat.n)
+            label = None if suite in labelled else suite
+            labelled.add(suite)
+            marker = markers.get(suite, "o")
+            ax.scatter(x + jitter, value, marker=marker, color="0.45", s=22, zorder=3, label=label)
+        low, high = stat.interval
+        ax.errorbar(x + 0.25, stat.mean, yerr=[[stat.mean - low], [high - stat.mean]] if stat.n > 1 else None,
+                    fmt="_", color="C3", markersize=16, capsize=4, zorder=4)  # fmt: skip
+    ax.axhline(0, color="0.3", lw=0.8)
+    names = [textwrap.fill(f"{c.a} − {c.b}", 26) for c in shown]
+    ax.set_xticks(range(len(shown)), names, fontsize=7)
+    ax.set_xlim(-0.6, len(shown) - 0.4)
+    ax.set_ylabel("AUC difference per block (points)")
+    ax.set_title(f"Paired AUC differences (mean, 95 % t-interval)\n{_subtitle(group)}", fontsize=9)
+    handles, labels = ax.get_legend_handles_labels()
+    if labels:
+        ax.legend(fontsize=7, loc="best")
+    return _save(fig, out_dir, "paired_auc")
 
 
 def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:

@@ -1,0 +1,208 @@
+"""Paired comparisons: methods compared block by block, where a block is one shared first stage.
+
+Runs that loaded one first stage (one benchmark, seed and training config, the same snapshot)
+differ only from the second task on, so the difference of two methods within a block removes the
+first stage's share of the variation, which between seeds is as large as a method's effect
+(docs/findings.md). For every two variants of a report group that meet in at least two blocks,
+the report gives the per-block differences of each quantity, their mean with a 95 % t-interval,
+and a two-sided sign-flip p-value: under "no difference" each block's difference is as likely to
+have either sign, so p is the share of the 2^n sign assignments whose mean is at least as far
+from zero as the one observed (exact up to ``EXACT_UP_TO`` blocks, else a seeded sample).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, method_sort_key
+from spread.report.first_stages import _first_stage, _training_config
+from spread.results import RunResult
+
+# what each block difference is taken of, in the order of the table (metrics as percentages)
+PAIRED_QUANTITIES: dict[str, tuple[str, float]] = {
+    "auc": ("AUC", 100.0),
+    "nbt": ("NBT", 100.0),
+    "fwt": ("FWT", 100.0),
+    "final": ("final success", 100.0),
+    "fresh": ("fresh tasks", 1.0),
+}
+EXACT_UP_TO = 16  # blocks: 2^16 sign assignments are enumerated; beyond, SAMPLED_FLIPS are drawn
+SAMPLED_FLIPS = 200_000
+
+
+def t_quantile(probability: float, df: int) -> float:
+    """Student's t quantile for ``probability`` in (0.5, 1), by bisection on its CDF.
+
+    The CDF is 1 - I_x(df/2, 1/2) / 2 with x = df / (df + t^2); the regularised incomplete beta is
+    integrated numerically (substituting u^(2/df) removes the endpoint singularity), enough for
+    four digits at every df >= 1.
+    """
+    if not 0.5 < probability < 1 or df < 1:
+        raise ValueError(f"t_quantile needs 0.5 < probability < 1 and df >= 1, got {probability}, {df}")
+    a, b = df / 2.0, 0.5
+    log_beta = math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
+
+    def upper_tail(t: float) -> float:  # P(T > t) = I_x(a, b) / 2
+        x = df / (df + t * t)
+        # I_x(a, b) = x^a / (a B(a, b)) * int_0^1 (1 - x v^(1/a))^(b-1) dv, midpoint rule
+        v = (np.arange(20_000) + 0.5) / 20_000
+        integral = np.mean((1.0 - x * v ** (1.0 / a)) ** (b - 1.0))
+        return 0.5 * math.exp(a * math.log(x) - log_beta) / a * integral
+
+    low, high = 0.0, 1.0
+    while upper_tail(high) > 1 - probability:
+        high *= 2
+    for _ in range(60):
+        middle = (low + high) / 2
+        low, high = (middle, high) if upper_tail(middle) > 1 - probability else (low, middle)
+    return (low + high) / 2
+
+
+def sign_flip_p(differences: np.ndarray, seed: int = 0) -> float:
+    """Two-sided sign-flip p-value of the mean of paired ``differences`` (1.0 when all are zero)."""
+    d = np.asarray(differences, dtype=float)
+    if not len(d):
+        return float("nan")
+    observed = abs(d.mean())
+    if len(d) <= EXACT_UP_TO:
+        signs = np.array(list(itertools.product((1.0, -1.0), repeat=len(d))))
+    else:
+        signs = np.random.default_rng(seed).choice((1.0, -1.0), size=(SAMPLED_FLIPS, len(d)))
+    means = np.abs(signs @ d) / len(d)
+    return float(np.mean(means >= observed - 1e-12 * max(1.0, observed)))
+
+
+@dataclass
+class PairedStat:
+    quantity: str
+    differences: list[float]  # per block, in the table's units
+
+    @property
+    def n(self) -> int:
+        return len(self.differences)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.differences))
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95 % t-interval of the mean difference (NaN for fewer than two blocks)."""
+        if self.n < 2:
+            return float("nan"), float("nan")
+        half = t_quantile(0.975, self.n - 1) * float(np.std(self.differences, ddof=1)) / math.sqrt(self.n)
+        return self.mean - half, self.mean + half
+
+    @property
+    def p(self) -> float:
+        return sign_flip_p(np.array(self.differences))
+
+    def to_dict(self) -> dict:
+        low, high = self.interval
+        finite = lambda v: v if math.isfinite(v) else None  # noqa: E731 -- JSON has no NaN
+        return {
+            "n": self.n, "mean": self.mean, "ci95": [finite(low), finite(high)], "p_sign_flip": self.p,
+            "differences": self.differences,
+        }  # fmt: skip
+
+
+@dataclass
+class PairedComparison:
+    """``a`` minus ``b`` over the blocks where both ran."""
+
+    a: str
+    b: str
+    blocks: list[str]  # "benchmark seed s"
+    stats: dict[str, PairedStat] = field(default_factory=dict)
+
+
+def block_of(run: RunResult) -> str:
+    """A run's block: the first-stage snapshot it trained or loaded (its cache key), or else its
+    benchmark, seed, preset, training config and first-stage results, which runs of one first stage
+    share."""
+    key = (run.raw.get("first_stage") or {}).get("key")
+    if key:
+        return f"key:{key}"
+    identity = [run.benchmark, run.seed, run.preset, _training_config(run), _first_stage(run)]
+    return json.dumps(identity, sort_keys=True, default=str)
+
+
+def _value(run: RunResult, quantity: str) -> float | None:
+    if quantity in RUN_QUANTITIES:
+        return RUN_QUANTITIES[quantity](run)
+    value = run.metrics.get(quantity)
+    return float(value) if isinstance(value, int | float) else None
+
+
+def paired_comparisons(group: ReportGroup) -> list[PairedComparison]:
+    """Every two variants of ``group`` that share at least two blocks, later method minus earlier
+    (the paper's order: SPREAD minus ER), each with its per-block differences."""
+    by_block: dict[str, dict[str, tuple[RunResult, str]]] = {}  # block -> variant label -> run
+    order: dict[str, tuple] = {}
+    for variant in group.variants:
+        order[variant.label] = (method_sort_key(variant.label), bool(variant.diff), variant.label)
+        for run in variant.runs:
+            if run.success_matrix and run.curves and run.curves[0]:
+                by_block.setdefault(block_of(run), {})[variant.label] = (run, _block_label(run))
+    labels = sorted(order, key=order.get)
+    comparisons = []
+    for first, second in itertools.combinations(labels, 2):
+        a, b = second, first  # the later method minus the earlier one
+        shared = [block for block, members in by_block.items() if a in members and b in members]
+        if len(shared) < 2:
+            continue
+        shared.sort(key=lambda block: by_block[block][a][1])
+        comparison = PairedComparison(a, b, [by_block[block][a][1] for block in shared])
+        for quantity, (_, scale) in PAIRED_QUANTITIES.items():
+            runs = [(by_block[block][a][0], by_block[block][b][0]) for block in shared]
+            pairs = [(_value(run_a, quantity), _value(run_b, quantity)) for run_a, run_b in runs]
+            if all(x is not None and y is not None for x, y in pairs):
+                comparison.stats[quantity] = PairedStat(quantity, [scale * (x - y) for x, y in pairs])
+        comparisons.append(comparison)
+    return comparisons
+
+
+def _block_label(run: RunResult) -> str:
+    return f"{run.benchmark} seed {run.seed}"
+
+
+def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
+    """The paired table: one row per comparison, each quantity's mean [95 % interval], AUC's p."""
+    if not comparisons:
+        return []
+    header = ["comparison", "blocks"] + [PAIRED_QUANTITIES[q][0] for q in PAIRED_QUANTITIES] + ["p (AUC)"]
+    lines = [
+        "#### Paired differences over shared first stages",
+        "",
+        "Each block is one first stage that both methods loaded; mean difference [95 % t-interval]"
+        " over the blocks (metrics in points, fresh tasks in tasks), and the two-sided sign-flip"
+        " p-value of the AUC difference.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for c in comparisons:
+        cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
+        for quantity in PAIRED_QUANTITIES:
+            stat = c.stats.get(quantity)
+            if stat is None:
+                cells.append("–")
+                continue
+            low, high = stat.interval
+            cells.append(f"{stat.mean:+.1f} [{low:+.1f}, {high:+.1f}]")
+        auc = c.stats.get("auc")
+        cells.append("–" if auc is None else f"{auc.p:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def paired_summary(comparisons: list[PairedComparison]) -> list[dict]:
+    return [
+        {"a": c.a, "b": c.b, "blocks": c.blocks, **{q: s.to_dict() for q, s in c.stats.items()}}
+        for c in comparisons
+    ]
