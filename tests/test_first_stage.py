@@ -162,16 +162,22 @@ def test_a_run_waits_for_the_first_stage_another_process_is_training(demo_dir, t
     assert sorted(k for k in set(got) | set(want) if k != "config" and got.get(k) != want.get(k)) == []
 
 
-def test_the_key_ignores_report_code_and_nothing_else(tmp_path):
-    """Editing a report table keeps every cached first stage; editing training code retires them."""
+def test_the_key_ignores_report_code_comments_and_docstrings_and_nothing_else(tmp_path):
+    """Editing a report table or a comment keeps every cached first stage; editing code retires them."""
     package = tmp_path / "spread"
     shutil.copytree(Path(spread.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
     before = tree_source_digest(package)
     (package / "report" / "tables.py").write_text("# another table\n", "utf-8")
     assert tree_source_digest(package) == before
-    with (package / "training" / "step.py").open("a") as f:
-        f.write("\n# another step\n")
-    assert tree_source_digest(package) != before
+    step = package / "training" / "step.py"
+    source = step.read_text("utf-8")
+    edited = source.replace('"""', '"""Another docstring. ', 1)
+    step.write_text("# a comment\n" + edited + "\n# another step\n")
+    assert tree_source_digest(package) == before  # comments and docstrings change nothing learnt
+    step.write_text(source + "\nLIMIT = 1\n")
+    one = tree_source_digest(package)
+    step.write_text(source + "\nLIMIT = 2\n")
+    assert len({before, one, tree_source_digest(package)}) == 3  # a changed constant retires them
 
 
 def test_training_never_imports_the_report_code():

@@ -9,8 +9,9 @@ loads that instead of training, and from there runs exactly as if it had trained
 about a fifth of a `long` run.
 
 The key is everything that can change the first stage: the whole config except its ``algo``
-section, the library versions, the source of this package that training runs (a snapshot from
-other code is never reused; the report code is left out) and the checksums of the first stage's
+section, the library versions, the code of this package that training runs (its syntax trees, so
+comments and docstrings do not count; a snapshot from other code is never reused; the report code
+is left out) and the checksums of the first stage's
 demo files (nor one from other demonstrations). A method opts in through
 ``Method.shares_first_stage``. A run holds the key's lock while it trains the stage, so a second
 run with the same key (a parallel sweep worker) waits for it instead of training it too. A
@@ -20,6 +21,7 @@ rewrites it.
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import json
@@ -40,17 +42,33 @@ class FirstStageWarning(UserWarning):
 
 
 # subpackages a training run never imports: editing a report table must not retrain first stages
-NOT_TRAINING_CODE = ("report",)
+NOT_TRAINING_CODE = ("report", "commands")
+
+
+def code_of(source: bytes) -> bytes:
+    """What of a module's source can change what it does: its syntax tree without comments and
+    docstrings (a comment edit keeps every cached first stage); the bytes when it does not parse."""
+    try:
+        tree = ast.parse(source)
+    except (SyntaxError, ValueError):
+        return source
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                if isinstance(body[0].value.value, str):
+                    node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False).encode()
 
 
 def tree_source_digest(root: Path) -> str:
-    """sha256 over the Python source (paths and bytes) under ``root`` that a training run executes."""
+    """sha256 over the code (paths and syntax trees) under ``root`` that a training run executes."""
     digest = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
         relative = path.relative_to(root)
         if relative.parts[0] in NOT_TRAINING_CODE:
             continue
-        digest.update(str(relative).encode() + b"\0" + path.read_bytes() + b"\0")
+        digest.update(str(relative).encode() + b"\0" + code_of(path.read_bytes()) + b"\0")
     return digest.hexdigest()
 
 
