@@ -46,3 +46,20 @@ def test_selftest_renders_and_steps_the_default_benchmark(capsys):
     assert main(["selftest"]) == 0
     out = capsys.readouterr().out
     assert "tabletop_object: 10 tasks" in out and "10 env steps OK" in out
+
+
+def test_overrides_may_come_before_later_options(monkeypatch, capsys):
+    import spread.training.trainer
+
+    seen = {}
+
+    def run_training(benchmark, algo, seed, out, preset, overrides, **kwargs):
+        seen.update(preset=preset, overrides=list(overrides))
+        metrics = dict.fromkeys(("fwt", "nbt", "auc"), 0.0)
+        return {"benchmark": benchmark, "algo": algo, "seed": seed, "metrics": metrics}
+
+    monkeypatch.setattr(spread.training.trainer, "run_training", run_training)
+    argv = ["train", "--benchmark", "tabletop_object", "--algo", "er", "--out", "run", "data.n_demos=2",
+            "--preset", "smoke", "algo.rank=4"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    assert seen == {"preset": "smoke", "overrides": ["data.n_demos=2", "algo.rank=4"]}

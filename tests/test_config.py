@@ -59,11 +59,57 @@ def test_overrides_are_parsed_to_the_field_type():
         ("train.lr=nan", "train.lr=nan is out of range"),
         ("train.warmup_steps=-1", r"train.warmup_steps=-1 is out of range; valid range \[0"),
         ("train.lr_min=0.5", "train.lr_min=0.5 is above train.lr=.*must not exceed lr"),
+        ("data.image_size=3", r"data.image_size=3 is out of range; valid range \[8, inf\)"),
+        ("data.seq_len=-1", r"data.seq_len=-1 is out of range; valid range \[1, inf\)"),
+        ("policy.text_encoder=bogus", "policy.text_encoder='bogus' is not valid; choose from minilm, bert"),
     ],
 )
 def test_bad_values_are_refused_with_the_key_named(override, message):
     with pytest.raises(ConfigError, match=message):
         resolve_config("tabletop_object", "spread", overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "seed, message",
+    [
+        (-5, r"seed=-5 is out of range; valid range \[0, 4294967295\]"),
+        (2**32, r"seed=4294967296 is out of range; valid range \[0, 4294967295\]"),
+        ("paper", "seed='paper': expected a value of type int"),  # a preset where the seed goes
+        (True, "seed=True: expected a value of type int"),
+        (1.5, "seed=1.5: expected a value of type int"),
+    ],
+)
+def test_a_seed_numpy_cannot_take_is_refused(seed, message):
+    with pytest.raises(ConfigError, match=message):
+        resolve_config("tabletop_object", "er", seed)
+    assert resolve_config("tabletop_object", "er", 2**32 - 1).seed == 2**32 - 1
+
+
+def test_the_smallest_image_size_is_the_smallest_the_policy_takes():
+    import torch
+
+    from spread.models import PolicyConfig
+    from spread.models.resnet import FiLMResNetEncoder
+    from spread.training.config import MIN_IMAGE_SIZE
+
+    size = MIN_IMAGE_SIZE
+    validate(resolve_config("tabletop_object", "er", overrides=[f"data.image_size={size}"]))
+    PolicyConfig.tiny(4, 2, 8, image_size=size)
+    trunk = FiLMResNetEncoder(size, 16, 0, (4, 8))  # its three stride-2 stages leave one pixel
+    assert trunk.feature_shape == (8, 1, 1) and trunk(torch.zeros(2, 3, size, size)).shape == (2, 16)
+    with pytest.raises(ValueError, match="image_size must be >= 8"):
+        PolicyConfig.tiny(4, 2, 8, image_size=size - 1)
+    with pytest.raises(ConfigError, match=f"data.image_size={size - 1} is out of range"):
+        resolve_config("tabletop_object", "er", overrides=[f"data.image_size={size - 1}"])
+
+
+def test_a_hand_edited_value_of_another_type_is_refused():
+    cfg = resolve_config("tabletop_object", "er")
+    cfg.eval.n_episodes = "five"
+    with pytest.raises(ConfigError, match="eval.n_episodes='five': expected a value of type int"):
+        validate(cfg)
+    cfg.eval.n_episodes, cfg.train.lr = 5, 1  # an int is a float
+    validate(cfg)
 
 
 def test_rank_above_feature_size_and_task_counts():

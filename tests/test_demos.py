@@ -136,6 +136,45 @@ def test_bad_arguments(tmp_path):
         parser.parse_args(["--benchmark", "toy", "--out", "x", "--tasks", "one"])
 
 
+def test_an_out_that_is_a_file_is_refused_in_one_line(tmp_path, capsys):
+    from spread.cli import main
+
+    file = tmp_path / "file"
+    file.write_text("not a folder")
+    for out, named in ((file, f"{file} is a file"), (file / "demos", f"lies under {file}, which is a file")):
+        argv = ["record", "--benchmark", "tabletop_object", "--out", str(out), "--num-demos", "1"]
+        assert main([*argv, "--tasks", "0", "--workers", "0", "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("spread record: error: ") and named in err, err
+    assert file.read_text() == "not a folder"
+
+
+def test_a_complete_dataset_is_read_without_write_access(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    import spread.data.demos as demos
+
+    bench = ToyBench()
+    paths = record(bench, tmp_path, num_demos=2)
+    for path in paths:
+        demos.lock_path(path).unlink()  # as a dataset is copied or shipped: its files only
+
+    def read_only(path):  # the lock file cannot be made: a read-only file system (chmod does not stop root)
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(demos.lock_path(path)))
+
+    monkeypatch.setattr(demos, "recording_lock", read_only)
+    tmp_path.chmod(0o555)
+    try:
+        assert record(bench, tmp_path, num_demos=2) == paths
+        assert record(bench, tmp_path, num_demos=1) == paths  # fewer than the files hold
+        with pytest.raises(OSError, match="Read-only file system"):  # more: recording takes the lock
+            record(bench, tmp_path, num_demos=3)
+    finally:
+        tmp_path.chmod(0o755)
+    assert not [p for p in tmp_path.iterdir() if p not in paths]
+
+
 def test_worker_processes_give_the_same_files(tmp_path):
     bench = ToyBench(expert_fail_every=3)
     inline = record(bench, tmp_path / "inline", num_demos=3)

@@ -14,6 +14,7 @@ import spread.evaluation.rollout
 from spread.cli import main
 from spread.evaluation.cli import heldout_init_ids
 from spread.training.checkpoint import save_policy, stage_policy_dir
+from spread.training.config import resolve_config
 from spread.training.seeding import matrix_eval_seed
 from spread.training.trainer import load_run_config, run_training
 
@@ -299,6 +300,92 @@ class Interrupt(Exception):
     pass
 
 
+def run_with_config(root: Path, config) -> Path:
+    """A run folder whose config.json is ``config`` (text as it is, a dict as JSON); its policy file
+    is never read, the config is refused first."""
+    run_dir = root / "run"
+    stage_policy_dir(run_dir, 0).mkdir(parents=True)
+    (stage_policy_dir(run_dir, 0) / "model.safetensors").touch()
+    (run_dir / "config.json").write_text(config if isinstance(config, str) else json.dumps(config))
+    return run_dir
+
+
+def edited_config(**sections) -> dict:
+    config = resolve_config(BENCH, "er", 0, "smoke").to_dict()
+    for name, value in sections.items():
+        config[name] = {**config[name], **value} if isinstance(value, dict) else value
+    return config
+
+
+@pytest.mark.parametrize(
+    "config, named",
+    [
+        ('{"seed": 0,', "not a readable JSON file (Expecting property name"),
+        ("[1, 2]", "expected a mapping of config sections, got list"),
+        (edited_config(eval={"n_episodes": -5}), "eval.n_episodes=-5 is out of range; valid range [1"),
+        (edited_config(data={"seq_len": -1}), "data.seq_len=-1 is out of range; valid range [1"),
+        (edited_config(benchmark="tabletop_nope"), "benchmark='tabletop_nope' is not valid; choose from"),
+        (edited_config(policy={"text_encoder": "bogus"}), "policy.text_encoder='bogus' is not valid; choose"),
+        (edited_config(eval={"n_envs": "2"}), "eval.n_envs='2': expected a value of type int"),
+    ],
+)  # fmt: skip
+def test_a_run_config_that_cannot_be_used_is_one_line_naming_it(tmp_path, capsys, config, named):
+    run_dir = run_with_config(tmp_path, config)
+    assert main(["eval", str(run_dir), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    (err,) = error_lines(capsys)
+    assert err.startswith(f"spread eval: error: {run_dir / 'config.json'}: ") and named in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_negative_workers_are_refused(tmp_path, capsys):
+    run_dir = run_with_config(tmp_path, edited_config())
+    with pytest.raises(SystemExit) as exit_:
+        main(["eval", str(run_dir), "--workers", "-1"])
+    assert exit_.value.code == 2 and "argument --workers: must be >= 0; got -1" in capsys.readouterr().err
+
+
+def test_an_out_that_is_a_file_is_refused_in_one_line(trained, tmp_path, capsys):
+    file = tmp_path / "file"
+    file.write_text("not a folder")
+    for out, named in ((file, f"{file} is a file"), (file / "eval", f"lies under {file}, which is a file")):
+        assert main(["eval", str(trained[0]), "--out", str(out), "--no-progress"]) == 2
+        (err,) = error_lines(capsys)
+        assert err.startswith("spread eval: error: ") and named in err, err
+    assert file.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize("finished", [0, 1])
+def test_a_stop_by_a_signal_says_what_was_kept(trained, tmp_path, monkeypatch, capsys, finished):
+    import os
+    import signal
+
+    real, calls = spread.evaluation.rollout.evaluate, []
+
+    def signalled_after_tasks(*a, **k):
+        if len(calls) == finished:
+            os.kill(os.getpid(), signal.SIGTERM)  # raises here, as in the middle of an episode
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(spread.evaluation.rollout, "evaluate", signalled_after_tasks)
+    out = tmp_path / "out"
+    argv = ["eval", str(trained[0]), "--workers", "0", "--max-steps", "3", "--no-progress", "--out", str(out)]
+    assert main(argv) == 128 + signal.SIGTERM
+    (err,) = error_lines(capsys)
+    if finished:
+        assert err == (
+            f"spread eval: stopped by SIGTERM; the 1 finished task(s) are in {out / 'eval.json'}; the same "
+            "command resumes with the next task"
+        )
+        assert len(eval_json(out)["tasks"]) == 1
+    else:
+        assert err == (
+            "spread eval: stopped by SIGTERM; no task had finished, so nothing was kept; the same command "
+            "starts the evaluation again"
+        )
+        assert not (out / "eval.json").exists()
+
+
 def episodes(record: dict) -> list[dict]:
     return [{k: v for k, v in task.items() if k != "wall_s"} for task in record["tasks"]]
 
@@ -399,7 +486,7 @@ def test_sigterm_stops_at_once_keeps_the_finished_tasks_and_leaves_no_worker(tra
     err = child.communicate(timeout=60)[1]
     lines = [line for line in err.strip().splitlines() if "Loading weights" not in line]
     assert child.returncode == 128 + signal.SIGTERM
-    assert lines[-1].startswith("spread eval: stopped by SIGTERM; the finished tasks are in")
+    assert lines[-1].startswith(f"spread eval: stopped by SIGTERM; the 1 finished task(s) are in {out}")
     kept = eval_json(out)
     assert kept["status"] == "running" and len(kept["tasks"]) == 1
     time.sleep(1)

@@ -233,6 +233,26 @@ def test_project_errors_reach_the_cli_user_as_one_line(finished_run, demo_dir, t
     assert "did you mean algo.rank?" in err and err.index("did you mean") < err.index("valid keys")
 
 
+def test_a_bad_seed_value_or_out_is_one_line_before_anything_is_written(demo_dir, tmp_path, capsys):
+    from spread.cli import main
+
+    file = tmp_path / "file"
+    file.write_text("not a folder")
+    run = tmp_path / "run"
+    for argv, named in (
+        (train_argv(run, demo_dir, "--seed", "-5"), "seed=-5 is out of range; valid range [0, 4294967295]"),
+        (train_argv(run, demo_dir, "--seed", str(2**32)), "seed=4294967296 is out of range"),
+        (train_argv(run, demo_dir, "data.image_size=3"), "data.image_size=3 is out of range; valid range [8"),
+        (train_argv(run, demo_dir, "policy.text_encoder=bogus"), "choose from minilm, bert, clip"),
+        (train_argv(file, demo_dir), f"{file} is a file, not a folder"),
+        (train_argv(file / "run", demo_dir), f"{file}/run lies under {file}, which is a file, not a folder"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("spread train: error: ") and named in err, err
+    assert not run.exists() and file.read_text() == "not a folder"
+
+
 # ------------------------------------------------------------------ 5. SIGINT / SIGTERM: stop, resume
 
 DETERMINISTIC = fault_suite.DETERMINISTIC  # 2 epochs of 4 steps, on the CPU, deterministic

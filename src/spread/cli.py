@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     sub_parser.add_argument(  # after the command too: `spread train ... --debug`
         "--debug", action="store_true", help=DEBUG_HELP
     )
-    args = sub_parser.parse_args(rest)
+    # options and positionals in any order: `spread train ... --out run data.demo_dir=X --preset quick`
+    args = sub_parser.parse_intermixed_args(rest)
     debug = debug or args.debug
     previous_debug, previous_format = os.environ.get("SPREAD_DEBUG"), warnings.formatwarning
     if debug:  # for the command's own error handling and the processes it starts, too

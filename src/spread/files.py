@@ -35,6 +35,22 @@ class RunWriteError(OSError):
         return (type(self), (self.filename, self.errno))
 
 
+class NotAFolderError(ValueError):
+    """A folder to write into (``--out``) that is a file, or lies under one; names the file."""
+
+
+def check_folder(folder: Path | str) -> None:
+    """Refuse ``folder`` before anything is written when it, or a folder above it, is a file (mkdir
+    would say only FileExistsError or NotADirectoryError, naming neither which nor why)."""
+    folder = Path(folder)
+    for path in (folder, *folder.parents):
+        if path.is_dir():
+            return
+        if path.exists():
+            where = "" if path == folder else f" lies under {path}, which"
+            raise NotAFolderError(f"{folder}{where} is a file, not a folder")
+
+
 def _os_error_code(exc: BaseException) -> int | None:
     """The errno of a failed write: an OSError's, or the one safetensors puts in its message."""
     if isinstance(exc, OSError):

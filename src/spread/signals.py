@@ -10,6 +10,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from collections.abc import Callable
 
 
 class StoppedBySignal(Exception):
@@ -68,9 +69,10 @@ class StopNow(_SignalHandlers):
     """SIGINT / SIGTERM raise ``StoppedBySignal`` where the code is, so ``finally`` blocks run (worker
     pools closed, locks released) and the message says what was kept."""
 
-    def __init__(self, kept: str):
-        self.kept = kept
+    def __init__(self, kept: str | Callable[[], str]):
+        self.kept = kept  # or a function: what was kept is known only when the signal comes
 
     def _handle(self, signum, frame) -> None:
         self.__exit__()  # a second signal during the clean-up takes the default way
-        raise StoppedBySignal(f"stopped by {signal.Signals(signum).name}; {self.kept}", signum)
+        kept = self.kept() if callable(self.kept) else self.kept
+        raise StoppedBySignal(f"stopped by {signal.Signals(signum).name}; {kept}", signum)

@@ -14,6 +14,7 @@ discarded with a warning; a finished file with fewer demos than asked for is ext
 One process records a file at a time: ``record_task`` holds an ``fcntl`` lock on
 ``<task_name>_demo.hdf5.lock`` beside it, so a second recorder of the same file (a second run
 sharing the demo cache) says once that it waits, and then reuses the file the first one finished.
+A complete file is used without the lock, so a finished dataset may be read-only.
 
 Stopping: under ``spread record``, SIGINT / SIGTERM stop every recording process after the demo
 it is on (``RecordingStopped``; the partial files keep every finished demo and the same command
@@ -39,7 +40,7 @@ import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
-from spread.files import waiting_lock
+from spread.files import check_folder, waiting_lock
 from spread.signals import StoppedBySignal, StopRequest
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
@@ -174,10 +175,25 @@ def record_task(
     """Record (or finish recording) ``num_demos`` successful expert demos of one task."""
     task = bench.task(task_index)
     path = Path(out_dir) / demo_file_name(task.name)
+    # a complete file is used without the lock (which is a file written beside it), so a read-only
+    # dataset needs no write access; a recorder checks again under the lock, where another may have
+    # finished the file meanwhile
+    if _is_complete(bench, task, path, num_demos, image_size):
+        if on_demo:
+            on_demo(num_demos)
+        return path
     with recording_lock(path):
         return _record_task_locked(
             bench, task_index, path, num_demos, image_size, seed, max_attempts, min_success_rate, on_demo
         )
+
+
+def _is_complete(bench, task, path: Path, num_demos: int, image_size: int) -> bool:
+    if not path.exists():
+        return False
+    with warnings.catch_warnings():  # an unreadable file is warned about once, where it is re-recorded
+        warnings.simplefilter("ignore")
+        return _finished_file_state(bench, task, path, num_demos, image_size) == "done"
 
 
 def _record_task_locked(
@@ -324,6 +340,7 @@ def record_demos(
         raise ValueError(f"need num_demos >= 1, image_size >= 8, workers >= 0; got {num_demos}, "
                          f"{image_size}, {workers}")  # fmt: skip
     out_dir = Path(out_dir)
+    check_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     kwargs = dict(
         image_size=image_size, seed=seed, max_attempts=max_attempts, min_success_rate=min_success_rate

@@ -60,11 +60,19 @@ def _init_states_arg(text: str) -> str | list[int]:
     return text if text in ("official", "heldout") else parse_ids(text)
 
 
-def _positive(text: str) -> int:
+def _at_least(text: str, low: int) -> int:
     value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}; got {value}")
     return value
+
+
+def _positive(text: str) -> int:
+    return _at_least(text, 1)
+
+
+def _non_negative(text: str) -> int:
+    return _at_least(text, 0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,7 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--episodes", type=_positive, help="episodes per task (default: the run's eval.n_episodes)"
     )
     parser.add_argument(
-        "--workers", type=int, help="env worker processes (default: the run's eval.n_envs; 0 = in process)"
+        "--workers",
+        type=_non_negative,
+        help="env worker processes (default: the run's eval.n_envs; 0 = in process)",
     )
     parser.add_argument(
         "--max-steps",
@@ -338,10 +348,10 @@ class Plan:
 def plan_evaluation(args: argparse.Namespace) -> Plan:
     from spread.algos import build_method
     from spread.benchmarks import BENCHMARK_NAMES, get_benchmark
-    from spread.training.trainer import load_run_config
+    from spread.training.config import load_run_config
 
     saved = locate_policy(args.policy)
-    cfg = load_run_config(saved.run_dir)
+    cfg = load_run_config(saved.run_dir)  # validated: a hand-edited value is refused here, in one line
     results = _read_results(saved.run_dir)
     if build_method(cfg.algo).adapts_policy_per_task:
         raise EvalError(
@@ -375,7 +385,7 @@ def plan_evaluation(args: argparse.Namespace) -> Plan:
         positions={k: order.index(k) if own and k in order else None for k in tasks},
         label=f"ids{min(args.init_states)}-{max(args.init_states)}" if explicit else args.init_states,
         max_steps=args.max_steps or (cfg.eval.max_steps if own else 0) or bench.max_steps,
-        n_workers=cfg.eval.n_envs if args.workers is None else max(0, args.workers),
+        n_workers=cfg.eval.n_envs if args.workers is None else args.workers,
     )
 
 
@@ -436,7 +446,7 @@ def run(args: argparse.Namespace) -> int:
 
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
-    from spread.files import atomic_write_json, sha256_file
+    from spread.files import atomic_write_json, check_folder, sha256_file
     from spread.signals import StopNow
     from spread.training.checkpoint import load_policy
     from spread.training.run_lock import RunLock
@@ -445,6 +455,8 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     plan = plan_evaluation(args)
     cfg, bench, saved = plan.cfg, plan.bench, plan.saved
+    out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
+    check_folder(out)
     own_order = plan.results["task_order"] if bench.name == cfg.benchmark else None
     embeddings = embeddings_for(cfg, bench, plan.tasks, own_order)
     device_cfg = copy.deepcopy(cfg)
@@ -452,9 +464,18 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(device_cfg)
     policy = load_policy(saved.folder, device)
     text_dim = int(embeddings[plan.tasks[0]].shape[-1])
-    out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
     lock = RunLock(out)
-    stop = StopNow(f"the finished tasks are in {out / 'eval.json'}; the same command resumes at the next")
+    written = 0  # tasks in OUT/eval.json, read by what a stop by a signal says was kept
+
+    def kept() -> str:
+        if not written:
+            return "no task had finished, so nothing was kept; the same command starts the evaluation again"
+        return (
+            f"the {written} finished task(s) are in {out / 'eval.json'}; the same command resumes "
+            "with the next task"
+        )
+
+    stop = StopNow(kept)
     try:
         stop.__enter__()  # a signal raises where the evaluation is: the finally below still runs
         check_fits(
@@ -500,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
         seeds = {k: task_seed(cfg.seed, saved.stage, plan.positions[k], k) for k in plan.tasks}
         planned = [(k, seeds[k], plan.init_ids[k]) for k in plan.tasks]
         record["tasks"] = tasks_done_before(out / "eval.json", record, planned)
-        record["tasks_resumed"] = len(record["tasks"])  # evaluated by an earlier, interrupted run
+        record["tasks_resumed"] = written = len(record["tasks"])  # by an earlier, interrupted run
         if record["tasks"] and not args.no_progress:
             done = f"{len(record['tasks'])} of {len(planned)} task(s) already evaluated"
             print(f"resuming {out / 'eval.json'}: {done}", file=sys.stderr)
@@ -529,6 +550,7 @@ def run(args: argparse.Namespace) -> int:
                 entry["videos"] = _film(runner, bench, task, result, seed, settings, out / "videos", out)
             record["tasks"].append(entry)
             atomic_write_json(out / "eval.json", record)  # a task at a time: an interrupted run keeps them
+            written = len(record["tasks"])
             if not args.no_progress:
                 done = f"{sum(result.successes)}/{len(ids)} in {result.wall_s:.0f} s"
                 tqdm.write(f"  task {task} ({language!r}): {done}", file=sys.stderr)

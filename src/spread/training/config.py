@@ -24,6 +24,7 @@ import re
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from spread.algos import settings as algo_settings
@@ -38,6 +39,9 @@ def algo_names() -> tuple[str, ...]:
 
 
 PROTOCOL_NAMES = ("sequential", "pretrain-then-sequential")
+SEED_MAX = 2**32 - 1  # numpy's seeds are 32-bit
+# PolicyConfig's own floor: the trunk's three stride-2 stages leave a 1x1 feature map at 8 px
+MIN_IMAGE_SIZE = 8
 
 
 class ConfigError(ValueError):
@@ -446,6 +450,29 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     return cfg
 
 
+# the values a declared type takes (bool is an int to Python, never to a config)
+_PLAIN_TYPES: dict[Any, tuple[type, ...]] = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
+
+
+def _leaves(obj: Any, prefix: str = "") -> typing.Iterator[tuple[str, Any, Any]]:
+    """(dotted key, value, declared type) of every field of ``obj`` and its sections."""
+    declared = algo_settings.field_types(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _leaves(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value, declared[f.name]
+
+
+def _check_types(cfg: RunConfig) -> None:
+    """Every value of its declared type: a seed passed positionally, a config.json edited by hand."""
+    for key, value, declared in _leaves(cfg):
+        allowed = _PLAIN_TYPES.get(declared)  # a Literal's values are checked as choices
+        if allowed and (not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed)):
+            raise ConfigError(f"{key}={value!r}: expected a value of type {declared.__name__}")
+
+
 def _check_choice(key: str, value: Any, choices: typing.Sequence[Any]) -> None:
     if value not in choices:
         raise ConfigError(f"{key}={value!r} is not valid; choose from {', '.join(map(str, choices))}")
@@ -479,7 +506,10 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     the protocol's task counts. Either may be None when not yet known.
     """
     from spread.benchmarks import BENCHMARK_NAMES
+    from spread.models.text import TEXT_ENCODERS
 
+    _check_types(cfg)
+    _check_range("seed", cfg.seed, 0, SEED_MAX)
     _check_choice("benchmark", cfg.benchmark, BENCHMARK_NAMES)
     _check_choice("preset", cfg.preset, PRESET_NAMES)
     _check_choice("algo.name", cfg.algo.name, algo_names())
@@ -497,6 +527,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
     _check_choice("policy.eval_noise", cfg.policy.eval_noise, ("full", "low"))
     _check_choice("policy.text_norm", cfg.policy.text_norm, ("none", "suite"))
+    _check_choice("policy.text_encoder", cfg.policy.text_encoder, TEXT_ENCODERS)
     _check_choice("protocol.name", cfg.protocol.name, PROTOCOL_NAMES)
     _check_choice("device.amp", cfg.device.amp, ("auto", "bf16", "off"))
     _check_choice("train.color_jitter", cfg.train.color_jitter, ("sample", "batch", "off"))
@@ -525,7 +556,6 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     for key, value in (
         ("data.n_demos", cfg.data.n_demos),
         ("data.seq_len", cfg.data.seq_len),
-        ("data.image_size", cfg.data.image_size),
         ("train.n_epochs", cfg.train.n_epochs),
         ("train.batch_size", cfg.train.batch_size),
         ("eval.every", cfg.eval.every),
@@ -533,6 +563,7 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         ("eval.heldout_episodes", cfg.eval.heldout_episodes),
     ):
         _check_range(key, value, 1)
+    _check_range("data.image_size", cfg.data.image_size, MIN_IMAGE_SIZE)
     _check_range("train.lr", cfg.train.lr, 0, low_open=True)
     if cfg.train.lr_min > cfg.train.lr:
         raise ConfigError(
@@ -576,4 +607,21 @@ def resolve_config(
     cfg = make_preset(preset, benchmark, algo, seed)
     apply_overrides(cfg, overrides)
     validate(cfg)
+    return cfg
+
+
+def load_run_config(run_dir: str | Path) -> RunConfig:
+    """A run folder's config.json, validated; one that cannot be used is a ConfigError naming it."""
+    path = Path(run_dir) / "config.json"
+    try:
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:  # missing, unreadable, not UTF-8, not JSON
+        raise ConfigError(f"{path}: not a readable JSON file ({exc})") from None
+    try:
+        if not isinstance(data, dict):
+            raise ConfigError(f"expected a mapping of config sections, got {type(data).__name__}")
+        cfg = from_dict(data)
+        validate(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     return cfg

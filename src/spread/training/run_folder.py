@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from spread.files import atomic_write_json
+from spread.files import atomic_write_json, check_folder
 from spread.training.config import ConfigError, from_dict
 from spread.training.run_lock import RunLock
 
@@ -28,6 +28,7 @@ def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None
     process trains it).
     """
     out = Path(out)
+    check_folder(out)
     config_path = out / "config.json"
     if config_path.is_file():
         try:
