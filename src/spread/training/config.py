@@ -250,7 +250,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "protocol.n_tasks": 0,
         "algo.n_memories": 500,
         # distil on the replayed windows only, the feature terms per element: on the 10-task
-        # stream Eq. 2 summed stopped fresh tasks, and on the whole batch the text term held a
+        # stream Eq. 2 summed forgot twice as much as ER, and on the whole batch the text term held a
         # new instruction where the one-task teacher put the old one (docs/findings.md)
         "algo.distill_on": "replay",
         "algo.feature_reduction": "mean",
