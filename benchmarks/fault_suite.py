@@ -244,7 +244,8 @@ def seen(done: Done, line: str | None) -> str:
 
 
 def comparable(results: dict) -> dict:
-    return {k: v for k, v in results.items() if k != "timings"}
+    # the content digest covers the timings too
+    return {k: v for k, v in results.items() if k not in ("timings", "content_sha256")}
 
 
 def read_json(path: Path):

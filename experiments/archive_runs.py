@@ -37,6 +37,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from spread.integrity import CHANGED, DIGEST_KEY, digest_matches, signed
 from spread.results import RESULTS_FILE
 from spread.sweep import FIRST_STAGE_CACHE, REQUEST_FILE
 from spread.training.checkpoint import CheckpointError, CheckpointStore, saved_policy_stages, stage_policy_dir
@@ -64,9 +65,12 @@ def relative_paths(value: Any, root: Path, file: Path, key: str = "") -> Any:
 
 def read_json(path: Path) -> Any:
     try:
-        return json.loads(path.read_text())
+        content = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise ArchiveError(f"{path}: not JSON ({error})") from None
+    if digest_matches(content) is False:
+        raise ArchiveError(f"{path}: {CHANGED}")
+    return content
 
 
 def newest_checkpoint(run_dir: Path) -> list[Path]:
@@ -126,6 +130,8 @@ def archive(
             binaries += last_policy(run_dir)
         target.mkdir(parents=True, exist_ok=True)
         for name, content in files.items():  # everything checked before anything is written
+            if isinstance(content, dict) and DIGEST_KEY in content:
+                content = signed(content)  # its paths were made relative
             (target / name).write_text(json.dumps(content, indent=1) + "\n")
         shutil.rmtree(target / CHECKPOINTS, ignore_errors=True)  # an older one, or the run is done
         for path in binaries:

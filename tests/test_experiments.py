@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from spread.integrity import digest_matches, signed
 from spread.report.runs import load_runs
 from spread.sweep import RunSpec, run_state
 from spread.training import run_training
@@ -29,11 +30,11 @@ def load_script(name: str):
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
-    """Smoke runs laid out as `spread sweep` writes them: OUT/<benchmark>/<algo>/default/seed0."""
+    """Smoke runs laid out as `spread sweep` writes them: OUT/<benchmark>/<algo>/seed0."""
     out = tmp_path_factory.mktemp("grid")
     demos = tmp_path_factory.mktemp("demos")
     for algo in ("sequential", "er", "spread"):
-        run_dir = out / "tabletop_object" / algo / "default" / "seed0"
+        run_dir = out / "tabletop_object" / algo / "seed0"
         run_training("tabletop_object", algo, 0, run_dir, "smoke", [f"data.demo_dir={demos}"])
     return out
 
@@ -53,7 +54,7 @@ def test_check_validation_lists_every_method_and_each_criterion(grid):
 def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
     script = load_script("check_validation")
     results = json.loads(
-        (grid / "tabletop_object" / "sequential" / "default" / "seed0" / "results.json").read_text()
+        (grid / "tabletop_object" / "sequential" / "seed0" / "results.json").read_text()
     )
     selected = np.mean([max(curve) for curve in results["curves"]])
     fresh = np.mean([row[k] for k, row in enumerate(results["success_matrix"])])
@@ -63,7 +64,7 @@ def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
 
 def test_check_validation_lists_each_run_under_its_suite(grid, tmp_path):
     script = load_script("check_validation")
-    results = json.loads((grid / "tabletop_object" / "er" / "default" / "seed0" / "results.json").read_text())
+    results = json.loads((grid / "tabletop_object" / "er" / "seed0" / "results.json").read_text())
     matrix, curves = results["success_matrix"], results["curves"]
     row = next(line for line in script.check(grid)[0] if line.startswith("| ER | 0 |"))
     cells = [cell.strip() for cell in row.strip("|").split("|")]
@@ -106,14 +107,14 @@ def probe(run_dir, *flags):
 
 
 def test_probe_policy_swap_prints_a_scene_by_instruction_table(grid):
-    out = probe(grid / "tabletop_object" / "er" / "default" / "seed0", "--swap")
+    out = probe(grid / "tabletop_object" / "er" / "seed0", "--swap")
     rows = [line for line in out.splitlines() if line.startswith("task ")]
     assert len(rows) == 2 and all(len(row.split("|")) == 3 for row in rows)
     assert "policy.text_norm=none" in out  # the smoke preset keeps the raw embeddings
 
 
 def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
-    out = probe(grid / "tabletop_object" / "sequential" / "default" / "seed0", "--seeds", "2")
+    out = probe(grid / "tabletop_object" / "sequential" / "seed0", "--seeds", "2")
     rows = [line for line in out.splitlines() if line.startswith("task ")]
     assert [row.split(":")[0] for row in rows] == ["task 0", "task 1"]
     assert all("over 2 seeds" in row for row in rows)
@@ -122,10 +123,10 @@ def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
 def copy_run(grid, method, tmp_path, **changes):
     """A copy of a smoke run whose results.json has ``changes`` applied (the policies are the same)."""
     run_dir = tmp_path / method
-    shutil.copytree(grid / "tabletop_object" / method / "default" / "seed0", run_dir)
+    shutil.copytree(grid / "tabletop_object" / method / "seed0", run_dir)
     results = json.loads((run_dir / "results.json").read_text())
     results.update(changes)
-    (run_dir / "results.json").write_text(json.dumps(results))
+    (run_dir / "results.json").write_text(json.dumps(signed(results)))  # as a run writes it
     return run_dir, results
 
 
@@ -259,7 +260,7 @@ def test_probe_policy_checkpoint_probes_the_newest_checkpoint_s_policy(grid, tmp
 
 
 def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_tasks_to_come(grid):
-    run_dir = grid / "tabletop_object" / "spread" / "default" / "seed0"
+    run_dir = grid / "tabletop_object" / "spread" / "seed0"
     script = str(EXPERIMENTS / "probe_policy.py")
     result = subprocess.run(
         [sys.executable, script, str(run_dir), "0", "--instruction-sensitivity"],
@@ -292,7 +293,7 @@ def test_probe_policy_instruction_sensitivity_refuses_a_one_task_stream(grid, tm
 
 
 def test_probe_policy_refuses_a_negative_number_of_draws(grid):
-    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    run_dir = grid / "tabletop_object" / "sequential" / "seed0"
     result = subprocess.run(
         [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1", "--bn-draws", "-1"],
         capture_output=True,
@@ -316,7 +317,7 @@ def test_probe_policy_refuses_bn_draws_for_a_policy_without_batchnorm(grid, monk
         return policy
 
     monkeypatch.setattr(script, "load_policy", load_without_batchnorm)
-    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    run_dir = grid / "tabletop_object" / "sequential" / "seed0"
     monkeypatch.setattr(sys, "argv", ["probe_policy.py", str(run_dir), "1", "--bn-draws", "2"])
     with pytest.raises(SystemExit) as exit_info:
         script.main()
@@ -347,7 +348,7 @@ def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, t
     ],
 )
 def test_probe_policy_names_a_missing_run_or_stage(grid, where, stage, message):
-    run_dir = grid / "tabletop_object" / where / "default" / "seed0"
+    run_dir = grid / "tabletop_object" / where / "seed0"
     result = subprocess.run(
         [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), stage],
         capture_output=True,
@@ -368,7 +369,7 @@ def retrain(run_dir, out, *args):
 
 
 def test_retrain_stage_trains_from_the_saved_policy_and_scores_every_epoch(grid, tmp_path):
-    run_dir = grid / "tabletop_object" / "sequential" / "default" / "seed0"
+    run_dir = grid / "tabletop_object" / "sequential" / "seed0"
     out = tmp_path / "retrained"
     runs = [retrain(run_dir, out, "--seed", "7", "--every", "1", "train.warmup_steps=2") for _ in range(2)]
     assert all(result.returncode == 0 for result in runs), runs[0].stderr
@@ -388,14 +389,14 @@ def test_retrain_stage_trains_from_the_saved_policy_and_scores_every_epoch(grid,
     ],
 )
 def test_retrain_stage_refuses_what_it_cannot_retrain(grid, tmp_path, where, args, message):
-    result = retrain(grid / "tabletop_object" / where / "default" / "seed0", tmp_path / "out", *args)
+    result = retrain(grid / "tabletop_object" / where / "seed0", tmp_path / "out", *args)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
 
 
 def test_retrain_stage_leaves_a_run_folder_given_as_out_alone(grid, tmp_path):
     other, _ = copy_run(grid, "er", tmp_path)
     before = sorted(p.relative_to(other) for p in other.rglob("*"))
-    result = retrain(grid / "tabletop_object" / "sequential" / "default" / "seed0", other)
+    result = retrain(grid / "tabletop_object" / "sequential" / "seed0", other)
     assert result.returncode == 2 and "another configuration" in result.stderr
     assert "Traceback" not in result.stderr
     assert sorted(p.relative_to(other) for p in other.rglob("*")) == before
@@ -403,11 +404,11 @@ def test_retrain_stage_leaves_a_run_folder_given_as_out_alone(grid, tmp_path):
 
 def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_path):
     runs = tmp_path / "runs"
-    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
-    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    run_dir = runs / "tabletop_object" / "er" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "seed0", run_dir)
     results = json.loads((run_dir / "results.json").read_text())
     results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos" / "tabletop_object_32px_v3")
-    (run_dir / "results.json").write_text(json.dumps(results))
+    (run_dir / "results.json").write_text(json.dumps(signed(results)))  # as a run writes it
     spec = RunSpec("tabletop_object", "er", 0, "smoke")
     (run_dir / "sweep_request.json").write_text(json.dumps(spec.request()))
     (run_dir / "eval" / "heldout").mkdir(parents=True)  # what `spread eval RUN --out RUN/eval/heldout` wrote
@@ -415,22 +416,24 @@ def test_archive_runs_copies_complete_runs_with_paths_made_relative(grid, tmp_pa
     (run_dir / "eval" / "heldout" / "eval.json").write_text(json.dumps({**evaluation, "status": "complete"}))
     (run_dir / "eval" / "official").mkdir()  # interrupted: it resumes there, the archive waits for it
     (run_dir / "eval" / "official" / "eval.json").write_text(json.dumps({**evaluation, "status": "running"}))
-    running = runs / "tabletop_object" / "spread" / "default" / "seed0"
+    running = runs / "tabletop_object" / "spread" / "seed0"
     running.mkdir(parents=True)
-    (running / "results.json").write_text(json.dumps({**results, "status": "running"}))
+    (running / "results.json").write_text(json.dumps(signed({**results, "status": "running"})))
 
     dest = tmp_path / "archive"
     archived, left_out = load_script("archive_runs").archive(runs, dest)
     assert archived == [run_dir.resolve()] and left_out == [running.resolve()]
-    copied = dest / "tabletop_object" / "er" / "default" / "seed0"
+    copied = dest / "tabletop_object" / "er" / "seed0"
     names = ["eval_heldout.json", "results.json", "sweep_request.json"]
     assert sorted(p.name for p in copied.iterdir()) == names
     kept_eval = json.loads((copied / "eval_heldout.json").read_text())
-    policy = "tabletop_object/er/default/seed0/policies/stage_1"
+    policy = "tabletop_object/er/seed0/policies/stage_1"
     assert kept_eval == {"policy": policy, "success_rate": 0.5, "status": "complete"}
     kept = json.loads((copied / "results.json").read_text())
     assert kept["config"]["data"]["demo_dir"] == "demos/tabletop_object_32px_v3"
-    del kept["config"], results["config"]
+    assert digest_matches(kept)  # re-signed after its paths were made relative
+    for entry in (kept, results):
+        del entry["config"], entry["content_sha256"]
     assert kept == results
     assert str(tmp_path) not in (copied / "results.json").read_text()
     # the report reads the archive as it reads the runs
@@ -452,8 +455,8 @@ def test_archive_runs_refuses_an_absolute_path_outside_the_grid_and_writes_nothi
 
 def test_archive_runs_names_a_corrupt_file(grid, tmp_path):
     runs = tmp_path / "runs"
-    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
-    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    run_dir = runs / "tabletop_object" / "er" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "seed0", run_dir)
     (run_dir / "results.json").write_text('{"status": "compl')
     command = [sys.executable, str(EXPERIMENTS / "archive_runs.py"), str(runs), str(tmp_path / "archive")]
     result = subprocess.run(command, capture_output=True, text=True)
@@ -463,11 +466,11 @@ def test_archive_runs_names_a_corrupt_file(grid, tmp_path):
 
 def test_archive_runs_names_a_corrupt_evaluation_and_writes_nothing(grid, tmp_path):
     runs = tmp_path / "runs"
-    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
-    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    run_dir = runs / "tabletop_object" / "er" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "seed0", run_dir)
     results = json.loads((run_dir / "results.json").read_text())
     results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos")  # archivable but for the eval
-    (run_dir / "results.json").write_text(json.dumps(results))
+    (run_dir / "results.json").write_text(json.dumps(signed(results)))  # as a run writes it
     (run_dir / "eval" / "heldout").mkdir(parents=True)
     (run_dir / "eval" / "heldout" / "eval.json").write_text('{"success_rate": 0.')  # a cut-off write
     dest = tmp_path / "archive"
@@ -495,7 +498,7 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
     first = subprocess.run(command, capture_output=True, text=True, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
     for algo in ("sequential", "spread"):
-        kept = archive / "tabletop_object" / algo / "default" / "seed0"
+        kept = archive / "tabletop_object" / algo / "seed0"
         assert sorted(p.name for p in kept.iterdir()) == [
             "config.json", "eval_heldout.json", "eval_official.json", "policies", "results.json",
             "sweep_request.json",
@@ -505,7 +508,7 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
         official = json.loads((kept / "eval_official.json").read_text())
         assert (heldout["init_states"], official["init_states"]) == ("heldout", "official")
         assert str(tmp_path) not in (kept / "eval_heldout.json").read_text()
-    spread_run = archive / "tabletop_object" / "spread" / "default" / "seed0"
+    spread_run = archive / "tabletop_object" / "spread" / "seed0"
     # Sequential trained the first stage, SPREAD loaded it
     assert json.loads((spread_run / "results.json").read_text())["first_stage_shared"] is True
     again = subprocess.run(command, capture_output=True, text=True, env=env)
@@ -520,11 +523,11 @@ def test_libero_cpu_script_trains_evaluates_archives_and_resumes(tmp_path):
 
 def test_archive_runs_running_names_a_corrupt_checkpoint_pointer(grid, tmp_path):
     runs = tmp_path / "runs"
-    run_dir = runs / "tabletop_object" / "er" / "default" / "seed0"
-    shutil.copytree(grid / "tabletop_object" / "er" / "default" / "seed0", run_dir)
+    run_dir = runs / "tabletop_object" / "er" / "seed0"
+    shutil.copytree(grid / "tabletop_object" / "er" / "seed0", run_dir)
     results = json.loads((run_dir / "results.json").read_text())
     results["config"]["data"]["demo_dir"] = str(runs.resolve() / "demos")
-    (run_dir / "results.json").write_text(json.dumps({**results, "status": "running"}))
+    (run_dir / "results.json").write_text(json.dumps(signed({**results, "status": "running"})))
     (run_dir / "checkpoints" / "latest.json").write_text('{"folder": "ckpt_0000')  # a cut-off write
     script = str(EXPERIMENTS / "archive_runs.py")
     command = [sys.executable, script, str(runs), str(tmp_path / "a"), "--running"]

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from matplotlib.container import BarContainer
 
+from spread.integrity import signed
 from spread.report import ResultsError, build_report, load_runs, read_results
 from spread.report.aggregate import algo_keys_read, forgetting_per_step, group_runs, seen_success_per_step
 from spread.report.tables import main_table, to_latex, to_markdown
@@ -282,6 +283,23 @@ def test_without_known_default_every_variant_is_labelled(tmp_path: Path) -> None
     assert sorted(v.label for v in group.main_variants()) == ["ER (epochs=5)", "ER (epochs=9)"]
 
 
+@pytest.mark.parametrize("layout", ["<algo>/seed<k>", "<algo>/default/seed<k>"])
+def test_without_known_default_the_sweeps_default_folder_tells_it(tmp_path: Path, layout: str) -> None:
+    root = tmp_path / "runs"
+    other = copy.deepcopy(BASE_CONFIG)
+    other["train"]["epochs"] = 9
+    default = synthetic_results("er", 0)
+    if layout == "<algo>/seed<k>":
+        folder = root / "tabletop_object" / "er" / "seed0"
+        folder.mkdir(parents=True)
+        (folder / "results.json").write_text(json.dumps(default))
+    else:
+        write_run(root, default)
+    write_run(root, synthetic_results("er", 0, config=other), tag="epochs=9")
+    (group,) = group_runs(load_runs([root]).runs, default_config=lambda run: None)
+    assert [v.label for v in group.main_variants()] == ["ER"]
+
+
 def test_a_setting_is_one_row_on_every_suite_when_no_default_is_known(tmp_path: Path) -> None:
     """Run alone on one suite (nothing to tell it from there) and beside another setting on a
     second suite, one setting of a method is one row of Table I, labelled alike on both."""
@@ -515,7 +533,7 @@ def test_write_results_refuses_what_it_could_not_read_back_and_keeps_the_file(tm
     bad["success_matrix"][1][0] = 1.5
     with pytest.raises(ResultsError, match=r"success_matrix\[1\]\[0\]"):
         write_results(path, bad)
-    assert json.loads(path.read_text()) == good  # the file on disk is the last good one
+    assert json.loads(path.read_text()) == signed(good)  # the file on disk is the last good one
 
 
 def _with_first_stage(results: dict, c00: float, curve0: list[float]) -> dict:

@@ -71,7 +71,8 @@ def run_until_killed(cmd, out, at_checkpoint: int, timeout_s: float = 120) -> bo
 
 
 def comparable(results: dict) -> dict:
-    return {k: v for k, v in results.items() if k != "timings"}
+    """All but the clock, and the digest, which covers the clock too."""
+    return {k: v for k, v in results.items() if k not in ("timings", "content_sha256")}
 
 
 def test_sigkill_and_resume_gives_the_same_results(tmp_path):

@@ -111,12 +111,20 @@ def test_duplicate_variants_collapse() -> None:
 
 
 def test_run_dir_layout_and_tags(tmp_path: Path) -> None:
-    spec = RunSpec("tabletop_goal", "spread", 2, "quick", ("algo.rank=16", "train.n_epochs=5"))
+    """<benchmark>/<method>/seed<k>; a variant's own overrides (not the grid's common ones) name
+    a folder between, by their leaf keys; the full overrides stay in the request and the config."""
+    specs = expand_grid(
+        ["tabletop_goal"], ["spread"], [2], overrides=["train.n_epochs=5", "device.num_threads=1"],
+        variants=[Variant(), Variant(("algo.rank=16", "train.n_epochs=5"))],
+    )  # fmt: skip
+    default, variant = specs
+    assert default.run_dir(tmp_path) == tmp_path / "tabletop_goal" / "spread" / "seed2"
+    assert variant.run_dir(tmp_path) == tmp_path / "tabletop_goal" / "spread" / "rank=16" / "seed2"
+    assert variant.request()["overrides"] == ["algo.rank=16", "device.num_threads=1", "train.n_epochs=5"]
     assert (
-        spec.run_dir(tmp_path)
-        == tmp_path / "tabletop_goal" / "spread" / "algo.rank=16,train.n_epochs=5" / "seed2"
+        RunSpec("tabletop_goal", "er", 0, "quick").run_dir(tmp_path)
+        == tmp_path / "tabletop_goal" / "er" / "seed0"
     )
-    assert RunSpec("tabletop_goal", "er", 0, "quick").run_dir(tmp_path).parent.name == "default"
     assert overrides_tag(["b=1", "a=2"]) == overrides_tag(["a=2", "b=1"]) == "a=2,b=1"
     odd = overrides_tag(["data.demo_dir=/x y"])
     assert "/" not in odd and " " not in odd and "~" in odd

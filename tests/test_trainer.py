@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from spread.algos.parts import OnlineEWC
+from spread.integrity import signed
 from spread.training import ConfigError, RunFolderError, resolve_config, run_training
 from spread.training.guards import NonFiniteLossError
 from spread.training.trainer import Trainer
@@ -65,7 +66,7 @@ def test_smoke_every_method_end_to_end(algo, tmp_path, demo_dir):
     out = tmp_path / algo
     results = smoke(algo, out, demo_dir)
     check_schema(results, 2)
-    assert json.loads((out / "results.json").read_text()) == results
+    assert json.loads((out / "results.json").read_text()) == signed(results)
     assert json.loads((out / "config.json").read_text()) == results["config"]
     assert results["config"]["algo"]["name"] == algo
     if algo == "multitask":

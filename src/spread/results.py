@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from spread.integrity import CHANGED, DIGEST_KEY, digest_matches, signed
+
 RESULTS_FILE = "results.json"
 SCHEMA_VERSION = 1
 STATUSES = ("running", "complete")
@@ -237,6 +239,8 @@ def read_results(path: Path | str) -> RunResult:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise ResultsError(path, None, f"not valid JSON ({err.msg} at line {err.lineno})") from err
+    if digest_matches(data) is False:
+        raise ResultsError(path, DIGEST_KEY, f"{CHANGED} (rerunning the run's command restores it)")
     return parse_results(data, path)
 
 
@@ -293,8 +297,9 @@ def new_results(
 
 
 def write_results(path: Path | str, data: dict[str, Any]) -> None:
-    """Validate ``data`` (``ResultsError`` names the bad key) and write it atomically to ``path``."""
+    """Validate ``data`` (``ResultsError`` names the bad key) and write it atomically to ``path``,
+    with the digest of its content (spread.integrity)."""
     from spread.files import atomic_write_json
 
     parse_results(data, path)
-    atomic_write_json(Path(path), data)
+    atomic_write_json(Path(path), signed(data))

@@ -1,6 +1,7 @@
 """`spread sweep`: a grid of runs (benchmarks × methods × seeds × override sets), on Ray or in sequence.
 
-Each run writes to ``OUT/<benchmark>/<algo>/<overrides-tag>/seed<k>``. The sweep is idempotent:
+Each run writes to ``OUT/<benchmark>/<algo>/seed<k>`` (``OUT/<benchmark>/<algo>/<variant>/seed<k>``
+for a variant: its own overrides, by their leaf keys, e.g. ``rank=16``). The sweep is idempotent:
 a run whose results.json is complete for the same request is skipped; an interrupted one is
 started again with the same command and the trainer resumes it; a failed run is reported and
 does not stop the others. The sweep ends with the aggregate report (``OUT/report``).
@@ -58,17 +59,24 @@ class RunSpec:
     overrides: tuple[str, ...] = ()
     # where demonstrations are cached ("" = OUT/demos); not part of a run's identity
     demo_root: str = field(default="", compare=False)
+    # the overrides that tell this variant from its method's others (not the grid's common ones):
+    # its folder's name; () = the method's default variant, which needs none
+    variant: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def tag(self) -> str:
-        return overrides_tag(self.overrides)
+        """The variant's short name ("" for the default): its own overrides by their leaf keys."""
+        return overrides_tag(item.split("=", 1)[0].rsplit(".", 1)[-1] + "=" + item.split("=", 1)[1]
+                             for item in self.variant) if self.variant else ""  # fmt: skip
 
     def run_dir(self, out: Path) -> Path:
-        return Path(out) / self.benchmark / self.algo / self.tag / f"seed{self.seed}"
+        return Path(out) / self.name
 
     @property
     def name(self) -> str:
-        return f"{self.benchmark}/{self.algo}/{self.tag}/seed{self.seed}"
+        """``<benchmark>/<method>/seed<k>``, with ``<variant>/`` before the seed for a variant."""
+        variant = f"{self.tag}/" if self.tag else ""
+        return f"{self.benchmark}/{self.algo}/{variant}seed{self.seed}"
 
     def request(self) -> dict[str, Any]:
         return {
@@ -114,7 +122,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, str]:
 def overrides_tag(overrides: Iterable[str]) -> str:
     """A folder name for an override set: readable, filesystem-safe, unique.
 
-    ``()`` -> ``default``; ``("algo.rank=16", "train.n_epochs=5")`` ->
+    ``()`` -> ``default``; ``("rank=16", "n_epochs=5")`` -> ``n_epochs=5,rank=16``;
+    ``("algo.rank=16", "train.n_epochs=5")`` ->
     ``algo.rank=16,train.n_epochs=5``. Characters outside ``[A-Za-z0-9._=+-]`` become ``_``;
     a long tag is cut and suffixed with a hash of the full set so two sets never share a folder.
     """
@@ -187,15 +196,17 @@ def expand_grid(
     seen: set[RunSpec] = set()
     for benchmark in benchmarks:
         for variant in variants or [Variant()]:
-            merged = {**common, **parse_overrides(variant.overrides)}
+            own = parse_overrides(variant.overrides)
+            merged = {**common, **own}
             items = tuple(sorted(f"{k}={v}" for k, v in merged.items()))
+            variant_items = tuple(sorted(f"{k}={v}" for k, v in own.items() if common.get(k) != v))
             for algo in algos:
                 if variant.algos is not None and algo not in variant.algos:
                     continue
                 if variant.benchmarks is not None and benchmark not in variant.benchmarks:
                     continue
                 for seed in seeds:
-                    spec = RunSpec(benchmark, algo, int(seed), preset, items)
+                    spec = RunSpec(benchmark, algo, int(seed), preset, items, variant=variant_items)
                     if spec not in seen:
                         seen.add(spec)
                         specs.append(spec)

@@ -284,8 +284,9 @@ def group_runs(
     """Split runs into comparable groups and, within each, into method variants.
 
     A method's default variant is the one whose config equals ``default_config(run)`` (the
-    trainer's resolved default); failing that, the one whose run folders sit in a folder named
-    ``default`` (the sweep's tag for no overrides), or the method's only variant. When none of
+    trainer's resolved default); failing that, the one whose run folders sit in the method's own
+    folder or in one named ``default`` (the sweep's layouts for no overrides), or the method's
+    only variant. When none of
     these tells, every variant is a row of Table I, labelled by the keys in which it differs.
     """
     by_group: dict[GroupKey, dict[tuple[str, str], dict[str, list[RunResult]]]] = {}
@@ -341,7 +342,8 @@ def _reference_config(
     if len(variants) == 1:
         return variants[0][0].config
     for members in variants:
-        if any(run.run_dir.parent.name == "default" for run in members):
+        # the sweep's layout for no overrides: <algo>/seed<k> (before 2026-12-24: <algo>/default/seed<k>)
+        if any(run.run_dir.parent.name in ("default", run.algo) for run in members):
             return members[0].config
     return None
 

@@ -8,6 +8,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from spread.integrity import signed
 from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, group_runs
 from spread.report.evaluations import evaluations_section
 from spread.report.figures import group_figures, paired_figure
@@ -99,7 +100,7 @@ def build_report(
 
         report.notes += write_videos([v for g in groups for v in g.main_variants()], out_dir / "videos")
     report.index.write_text(_index_markdown(report))
-    (out_dir / "summary.json").write_text(json.dumps(_summary(report), indent=2))
+    (out_dir / "summary.json").write_text(json.dumps(signed(_summary(report)), indent=2))
     return report
 
 
