@@ -63,3 +63,38 @@ def test_overrides_may_come_before_later_options(monkeypatch, capsys):
             "--preset", "smoke", "algo.rank=4"]  # fmt: skip
     assert main(argv) == 0, capsys.readouterr().err
     assert seen == {"preset": "smoke", "overrides": ["data.n_demos=2", "algo.rank=4"]}
+
+
+def test_print_config_is_the_resolved_config_and_writes_nothing(tmp_path, capsys):
+    import json
+
+    from spread.training.config import resolve_config
+
+    out = tmp_path / "run"
+    argv = ["train", "--benchmark", "tabletop_goal", "--algo", "spread", "--out", str(out)]
+    argv += ["--preset", "long"]
+    assert main([*argv, "--print-config", "algo.rank=32"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == resolve_config("tabletop_goal", "spread", 0, "long", ["algo.rank=32"]).to_dict()
+    assert printed["algo"]["rank"] == 32 and not out.exists()
+    assert main([*argv, "--print-config", "eval.every=0"]) == 2  # validated like a run
+    assert "eval.every=0 is out of range" in capsys.readouterr().err
+
+
+def test_train_help_documents_every_config_key(capsys):
+    import dataclasses
+
+    from spread.training.config import RunConfig
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    for section in dataclasses.fields(RunConfig):
+        value = getattr(RunConfig(), section.name)
+        if dataclasses.is_dataclass(value):
+            for f in dataclasses.fields(value):
+                if section.name != "algo" or f.name != "name":
+                    key = f"\n    {section.name}.{f.name}="  # a line of its own, indented
+                    assert key in text, key
+                    line = text[text.index(key) + 1 :].split("\n")[0]
+                    assert ": " in line, f"{key.strip()} has no help text"

@@ -25,9 +25,10 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from spread.algos import settings as algo_settings
+from spread.algos.settings import setting
 
 
 def algo_names() -> tuple[str, ...]:
@@ -48,12 +49,18 @@ class ConfigError(ValueError):
     """A configuration key or value that cannot be used; the message names it."""
 
 
+# Every key declares its default, its help text and its valid choices (a Literal) or range, once:
+# `validate` checks them all the same way and `spread train --help` prints them.
 @dataclass
 class DataConfig:
-    demo_dir: str = ""  # "" -> a cache next to OUT (see trainer.resolve_demo_dir)
-    n_demos: int = 50  # demonstrations per task (LIBERO: 50)
-    seq_len: int = 10  # window length (LIBERO: 10)
-    image_size: int = 128  # demo and evaluation image size (LIBERO: 128)
+    """demonstrations and windows"""
+
+    demo_dir: str = setting("", "demo folder; '' = a cache next to OUT (trainer.resolve_demo_dir)")
+    n_demos: int = setting(50, "demonstrations per task (LIBERO: 50)", min=1)
+    seq_len: int = setting(10, "window length in steps (LIBERO: 10)", min=1)
+    image_size: int = setting(
+        128, "demo and evaluation image size in px (LIBERO: 128; the policy's floor is 8)", min=MIN_IMAGE_SIZE
+    )
 
 
 def _algo_config() -> type:
@@ -82,84 +89,114 @@ AlgoConfig = _algo_config()
 
 @dataclass
 class TrainConfig:
-    n_epochs: int = 50
-    first_stage_epochs: int = 0  # epochs of the first stage (a policy from scratch); 0 = n_epochs
-    batch_size: int = 32
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    lr_min: float = 1e-5  # cosine annealing floor
-    # linear lr warm-up over the first optimizer steps of every stage that starts from a trained
-    # policy (0 = none, LIBERO); the first stage's policy is fresh and is warmed up only on request
-    warmup_steps: int = 0
-    warmup_first_stage: bool = False
-    grad_clip: float = 100.0  # 0 = no clipping
-    # LIBERO's epoch 0: a no-grad train-mode pass over the new task before its zero-shot
-    # evaluation, which moves BatchNorm's running statistics (false: evaluate the policy as it is)
-    zero_shot_pass: bool = True
-    # every N optimizer steps, the gradient norm of each loss term alone (trunk, transformer, all)
-    # and its cosine with the BC gradient, into results.json["audit"]; 0 = off (no cost)
-    audit_every: int = 0
-    augment: bool = True  # random 8-px translation + colour jitter
-    translation: int = 8
-    # colour jitter (when augment): "sample" = LIBERO ResNet-T's BatchWiseImgColorJitterAug (one
-    # draw per sample, skipped with p 0.1); "batch" = ImgColorJitterAug, one draw per batch (skipped
-    # with p 0.05), what runs before this key used; "off" = translation only
-    color_jitter: str = "sample"
-    max_steps_per_epoch: int = 0  # 0 = a full pass over the data
-    deterministic: bool = False  # torch deterministic algorithms (bit-identical CPU resume)
+    """optimisation and augmentation"""
+
+    n_epochs: int = setting(50, "epochs per task (LIBERO: 50)", min=1)
+    first_stage_epochs: int = setting(
+        0, "epochs of the first stage (a policy from scratch); 0 = n_epochs", min=0
+    )
+    batch_size: int = setting(32, "windows per batch, before replay (LIBERO: 32)", min=1)
+    lr: float = setting(1e-4, "AdamW learning rate (LIBERO: 1e-4)", min=0, min_open=True)
+    weight_decay: float = setting(1e-4, "AdamW weight decay (LIBERO: 1e-4)", min=0)
+    lr_min: float = setting(1e-5, "cosine annealing floor, at most lr (LIBERO: 1e-5)", min=0)
+    warmup_steps: int = setting(
+        0, "linear lr warm-up over the first steps of every stage that starts from a trained policy "
+        "(0 = none, LIBERO)", min=0,
+    )  # fmt: skip
+    warmup_first_stage: bool = setting(False, "warm up the first stage too (its policy is fresh)")
+    grad_clip: float = setting(100.0, "gradient norm clip; 0 = none (LIBERO: 100)", min=0)
+    zero_shot_pass: bool = setting(
+        True, "LIBERO's epoch 0: a no-grad train-mode pass over the new task before its zero-shot "
+        "evaluation, which moves BatchNorm's running statistics",
+    )  # fmt: skip
+    audit_every: int = setting(
+        0, "every N steps, each loss term's gradient norm and its cosine with BC's into "
+        "results.json['audit']; 0 = off", min=0,
+    )  # fmt: skip
+    augment: bool = setting(True, "random translation + colour jitter (LIBERO's ResNet-T augmentation)")
+    translation: int = setting(8, "translation augmentation in px (LIBERO: 8 of 128)", min=0)
+    color_jitter: Literal["sample", "batch", "off"] = setting(
+        "sample", "colour jitter: sample = one draw per sample (LIBERO ResNet-T's "
+        "BatchWiseImgColorJitterAug), batch = one per batch, off = translation only",
+    )  # fmt: skip
+    max_steps_per_epoch: int = setting(0, "cap on optimizer steps per epoch; 0 = a full pass", min=0)
+    deterministic: bool = setting(False, "torch deterministic algorithms (bit-identical CPU resume)")
 
 
 @dataclass
 class EvalConfig:
-    every: int = 5  # evaluate the current task every `every` epochs (and at epoch 0)
-    n_episodes: int = 20
-    max_steps: int = 600  # 0 = the benchmark's own horizon
-    n_envs: int = 20  # env worker processes (LIBERO: 20 in parallel); 0 = step the env in this process
-    model_selection: str = "official"  # "official" (LIBERO) | "heldout" (honest)
-    # the policy a stage keeps: "best" evaluated epoch (LIBERO's lifelong methods; ties keep the
-    # earlier) | "last" epoch (LIBERO's multitask.yaml, eval_in_train false: the multitask default)
-    keep: str = "best"
-    heldout_episodes: int = 10  # episodes on held-out init states for model selection
+    """evaluation and model selection"""
+
+    every: int = setting(
+        5, "evaluate the current task every N epochs, at epoch 0 and the last (LIBERO: 5)", min=1
+    )
+    n_episodes: int = setting(20, "episodes per evaluation (LIBERO: 20)", min=1)
+    max_steps: int = setting(600, "steps per episode; 0 = the benchmark's own horizon (LIBERO: 600)", min=0)
+    n_envs: int = setting(20, "env worker processes; 0 = step the envs in this process (LIBERO: 20)", min=0)
+    model_selection: Literal["official", "heldout"] = setting(
+        "official",
+        "init states that choose a stage's epoch: official = the test's (LIBERO), heldout = others",
+    )
+    keep: Literal["best", "last"] = setting(
+        "best", "the policy a stage keeps: best evaluated epoch (LIBERO's lifelong methods) or last "
+        "(LIBERO's multitask.yaml)",
+    )  # fmt: skip
+    heldout_episodes: int = setting(10, "episodes on held-out init states for model selection", min=1)
 
 
 @dataclass
 class PolicySection:
-    size: str = "paper"  # "paper" | "small" | "tiny" (PolicyConfig presets)
-    text_encoder: str = "minilm"
-    # evaluation actions: "full" samples the GMM as LIBERO does; "low" samples its modes with a
-    # fixed small std (robomimic's low-noise evaluation)
-    eval_noise: str = "full"
-    # task embeddings: "none" feeds the encoder's vectors as LIBERO does; "suite" centres the
-    # suite's instructions on their mean and scales them to unit RMS (models.text.standardize_over_suite)
-    text_norm: str = "none"
+    """policy model"""
+
+    size: Literal["paper", "small", "tiny"] = setting(
+        "paper", "ResNet-T size (PolicyConfig presets; paper = LIBERO's)"
+    )
+    text_encoder: str = setting("minilm", "frozen sentence encoder of the task instructions (models.text)")
+    eval_noise: Literal["full", "low"] = setting(
+        "full", "evaluation actions: full = sample the GMM (LIBERO), low = its modes with a small fixed std "
+        "(robomimic's low-noise evaluation)",
+    )  # fmt: skip
+    text_norm: Literal["none", "suite"] = setting(
+        "none", "task embeddings: none = the encoder's (LIBERO), suite = centred on the suite's mean "
+        "and scaled to unit RMS",
+    )  # fmt: skip
 
 
 @dataclass
 class ProtocolConfig:
-    name: str = "sequential"
-    n_pretrain: int = 0  # first n tasks learned jointly (pretrain-then-sequential)
-    task_order: int = 0  # index into the benchmark's task orders
-    n_tasks: int = 0  # 0 = every task of the order
+    """task stream"""
+
+    name: Literal["sequential", "pretrain-then-sequential"] = setting(
+        "sequential",
+        "sequential (the SPREAD paper) or pretrain-then-sequential (LOTUS's: n_pretrain jointly)",
+    )
+    n_pretrain: int = setting(0, "first n tasks learned jointly (pretrain-then-sequential; LOTUS: 6)", min=0)
+    task_order: int = setting(0, "index into the benchmark's task orders", min=0)
+    n_tasks: int = setting(0, "tasks of the order to learn; 0 = all", min=0)
 
 
 @dataclass
 class DeviceConfig:
-    device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
-    amp: str = "auto"  # "auto" (bf16 on CUDA) | "bf16" | "off"
-    compile: bool = False
-    num_threads: int = 0  # torch CPU threads; 0 = torch's default
-    # read the loss sums and the NaN / inf guard back from the device every N steps (a host sync
-    # each time) and at every epoch's end; 0 = auto: every step on the CPU (where reading costs
-    # nothing, and a fault stops before its step), every 50 on a GPU
-    sync_every: int = 0
+    """where it runs"""
+
+    device: str = setting("auto", "auto | cpu | cuda | cuda:N")
+    amp: Literal["auto", "bf16", "off"] = setting("auto", "mixed precision: auto = bf16 on CUDA")
+    compile: bool = setting(False, "torch.compile the policy")
+    num_threads: int = setting(0, "torch CPU threads; 0 = torch's default", min=0)
+    sync_every: int = setting(
+        0, "read the loss sums and the NaN guard back from the device every N steps; 0 = every step "
+        "on the CPU, every 50 on a GPU", min=0,
+    )  # fmt: skip
 
 
 @dataclass
 class LogConfig:
-    tensorboard: bool = True
-    wandb: bool = False
-    wandb_project: str = "spread"
-    progress: bool = True
+    """logging"""
+
+    tensorboard: bool = setting(True, "TensorBoard event files in OUT/tb")
+    wandb: bool = setting(False, "Weights & Biases (the wandb extra)")
+    wandb_project: str = setting("spread", "W&B project")
+    progress: bool = setting(True, "progress bars")
 
 
 @dataclass
@@ -522,49 +559,14 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
         and algo_settings.DistillationSettings in method_settings(cfg.algo.name)
     ):
         raise ConfigError("algo.distill_on=replay needs a replay memory; algo.n_memories is 0")
-    _check_choice("eval.model_selection", cfg.eval.model_selection, ("official", "heldout"))
-    _check_choice("eval.keep", cfg.eval.keep, ("best", "last"))
-    _check_choice("policy.size", cfg.policy.size, ("paper", "small", "tiny"))
-    _check_choice("policy.eval_noise", cfg.policy.eval_noise, ("full", "low"))
-    _check_choice("policy.text_norm", cfg.policy.text_norm, ("none", "suite"))
+    for name, section in _sections(cfg).items():
+        if name != "algo" and dataclasses.is_dataclass(section):
+            _check_declared(name, section)
     _check_choice("policy.text_encoder", cfg.policy.text_encoder, TEXT_ENCODERS)
-    _check_choice("protocol.name", cfg.protocol.name, PROTOCOL_NAMES)
-    _check_choice("device.amp", cfg.device.amp, ("auto", "bf16", "off"))
-    _check_choice("train.color_jitter", cfg.train.color_jitter, ("sample", "batch", "off"))
     if not (cfg.device.device in ("auto", "cpu", "cuda") or cfg.device.device.startswith("cuda:")):
         raise ConfigError(
             f"device.device={cfg.device.device!r} is not valid; choose from auto, cpu, cuda, cuda:N"
         )
-    for key, value in (
-        ("train.weight_decay", cfg.train.weight_decay),
-        ("train.grad_clip", cfg.train.grad_clip),
-        ("train.lr_min", cfg.train.lr_min),
-        ("train.max_steps_per_epoch", cfg.train.max_steps_per_epoch),
-        ("train.warmup_steps", cfg.train.warmup_steps),
-        ("train.first_stage_epochs", cfg.train.first_stage_epochs),
-        ("train.audit_every", cfg.train.audit_every),
-        ("train.translation", cfg.train.translation),
-        ("eval.max_steps", cfg.eval.max_steps),
-        ("eval.n_envs", cfg.eval.n_envs),
-        ("protocol.n_pretrain", cfg.protocol.n_pretrain),
-        ("protocol.task_order", cfg.protocol.task_order),
-        ("protocol.n_tasks", cfg.protocol.n_tasks),
-        ("device.num_threads", cfg.device.num_threads),
-        ("device.sync_every", cfg.device.sync_every),
-    ):
-        _check_range(key, value, 0)
-    for key, value in (
-        ("data.n_demos", cfg.data.n_demos),
-        ("data.seq_len", cfg.data.seq_len),
-        ("train.n_epochs", cfg.train.n_epochs),
-        ("train.batch_size", cfg.train.batch_size),
-        ("eval.every", cfg.eval.every),
-        ("eval.n_episodes", cfg.eval.n_episodes),
-        ("eval.heldout_episodes", cfg.eval.heldout_episodes),
-    ):
-        _check_range(key, value, 1)
-    _check_range("data.image_size", cfg.data.image_size, MIN_IMAGE_SIZE)
-    _check_range("train.lr", cfg.train.lr, 0, low_open=True)
     if cfg.train.lr_min > cfg.train.lr:
         raise ConfigError(
             f"train.lr_min={cfg.train.lr_min} is above train.lr={cfg.train.lr}; the cosine schedule "
