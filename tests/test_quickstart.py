@@ -28,7 +28,7 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     assert "Table I" in printed and "preset smoke" in printed
     for algo in DEMO_ALGOS:
         assert f"| {method_name(algo)} |" in printed
-        results = out / "runs" / DEMO_BENCHMARK / algo / "default" / "seed0" / "results.json"
+        results = out / "runs" / DEMO_BENCHMARK / algo / "seed0" / "results.json"
         results = json.loads(results.read_text())
         assert results["status"] == "complete"
         # the first method trains the first stage; the others load it (spread/training/first_stage.py)
