@@ -6,3 +6,8 @@ benchmarks -> data -> training (one loop) + algos (composable parts) + losses ->
 """
 
 __version__ = "0.1.0"
+
+from spread import gym_registration as _gym_registration  # noqa: E402
+
+# `gymnasium.make("spread/tabletop_goal-v0", task=3)` after `import spread` (docs/data_and_evaluation.md)
+_gym_registration.install()

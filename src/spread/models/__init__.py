@@ -1,4 +1,5 @@
-"""The ResNet-T GMM policy (LIBERO's ``bc_transformer_policy``) and frozen sentence encoders."""
+"""The ResNet-T GMM policy (LIBERO's ``bc_transformer_policy``), its stand-alone folders, and frozen
+sentence encoders."""
 
 from spread.models.gmm import GMMHead, sample_gmm
 from spread.models.libero_compat import (
@@ -14,6 +15,7 @@ from spread.models.policy import (
     PolicyOutput,
     ResNetTPolicy,
 )
+from spread.models.pretrained import PolicyActor, PretrainedPolicy, PretrainedPolicyError
 from spread.models.resnet import FiLMResNetEncoder
 from spread.models.text import TextEncoder, TextEncoderUnavailable, get_text_encoder
 
@@ -21,9 +23,12 @@ __all__ = [
     "MODALITIES",
     "FiLMResNetEncoder",
     "GMMHead",
+    "PolicyActor",
     "PolicyBatchError",
     "PolicyConfig",
     "PolicyOutput",
+    "PretrainedPolicy",
+    "PretrainedPolicyError",
     "ResNetTPolicy",
     "TextEncoder",
     "TextEncoderUnavailable",

@@ -383,6 +383,22 @@ class ResNetTPolicy(nn.Module):
         finally:
             self.train(was_training)
 
+    # -- a folder that stands alone (spread.models.pretrained, which imports this module) ------
+    def save_pretrained(self, folder, **kwargs):
+        """config.json, model.safetensors and a README.md model card in ``folder``; the keyword
+        arguments (benchmark, tasks, task_embeddings, ...) are ``pretrained.save_pretrained``'s."""
+        from spread.models.pretrained import save_pretrained
+
+        return save_pretrained(self, folder, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, source, device="cpu", revision: str | None = None) -> ResNetTPolicy:
+        """The policy of a ``save_pretrained`` folder or Hugging Face Hub id, in eval mode (with its
+        task embeddings: ``PretrainedPolicy.from_pretrained``)."""
+        from spread.models.pretrained import PretrainedPolicy
+
+        return PretrainedPolicy.from_pretrained(source, device, revision).policy
+
 
 def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5, teacher: bool = False) -> float:
     """Median seconds of one AdamW step (forward, -log_prob, backward, update) on random data.

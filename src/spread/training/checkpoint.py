@@ -34,6 +34,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 from spread.files import atomic_write_bytes, atomic_write_json, make_dir, sha256_file
+from spread.models.pretrained import weights_bytes
 
 _TREE_KEY = "spread_tree"
 CHECKSUMS = "checksums.json"
@@ -124,9 +125,8 @@ def save_policy(folder: Path, policy: torch.nn.Module) -> dict[str, str]:
     """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically; their sha256."""
     folder = Path(folder)
     make_dir(folder)
-    state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     return {
-        "model.safetensors": atomic_write_bytes(folder / "model.safetensors", safetensors_bytes(state)),
+        "model.safetensors": atomic_write_bytes(folder / "model.safetensors", weights_bytes(policy)),
         "config.json": atomic_write_json(folder / "config.json", policy.config.to_dict()),
     }
 
@@ -148,7 +148,10 @@ def load_policy(folder: Path, device: str | torch.device = "cpu"):
     config_path = Path(folder) / "config.json"
     if not config_path.is_file():
         raise CheckpointError(f"{config_path}: policy config is missing")
-    policy = ResNetTPolicy(PolicyConfig.from_dict(json.loads(config_path.read_text())))
+    try:
+        policy = ResNetTPolicy(PolicyConfig.from_dict(json.loads(config_path.read_text())))
+    except (OSError, ValueError, TypeError, KeyError, RecursionError) as exc:
+        raise CheckpointError(f"{config_path}: unreadable policy config ({exc})") from None
     policy.load_state_dict(load_policy_state(folder))
     return policy.to(device).eval()
 

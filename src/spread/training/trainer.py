@@ -26,6 +26,7 @@ import functools
 import os
 import platform
 import random
+import shlex
 import signal
 import time
 import warnings
@@ -39,11 +40,12 @@ from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.files import sha256_file
+from spread.models.pretrained import CONFIG_FILE
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.signals import StopRequest
 from spread.training.audit import GradientAudit
 from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
-from spread.training.config import ConfigError, RunConfig, from_dict, resolve_config, validate
+from spread.training.config import ConfigError, RunConfig, from_dict, make_preset, resolve_config, validate
 from spread.training.first_stage import (
     SHARED_RESULT_KEYS,
     FirstStageCache,
@@ -65,6 +67,7 @@ from spread.training.seeding import (
 from spread.training.step import train_step
 
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
+FINAL_POLICY_DIR = "policy"  # beside results.json: the final policy, a folder that stands alone
 
 
 # ----------------------------------------------------------------------------------- small helpers
@@ -109,11 +112,15 @@ def build_policy_config(cfg: RunConfig, joint_dim: int, gripper_dim: int, text_d
     )
 
 
-def task_embeddings(cfg: RunConfig, bench, task_indices) -> torch.Tensor:
-    """The policy's ``task_emb`` (n, E) for each of ``task_indices``, as ``policy.text_norm`` asks."""
+def task_embeddings(cfg: RunConfig, bench, task_indices, encoder=None) -> torch.Tensor:
+    """The policy's ``task_emb`` (n, E) for each of ``task_indices``, as ``policy.text_norm`` asks.
+
+    ``encoder``: one of ``cfg.policy.text_encoder`` to reuse (its memory returns the vectors it
+    computed before, bit for bit); by default a fresh one.
+    """
     from spread.models.text import get_text_encoder, standardize_over_suite
 
-    encoder = get_text_encoder(cfg.policy.text_encoder)
+    encoder = encoder or get_text_encoder(cfg.policy.text_encoder)
     task_indices = [int(k) for k in task_indices]
     if cfg.policy.text_norm == "none":
         return encoder.encode([bench.task(k).language for k in task_indices])
@@ -121,6 +128,21 @@ def task_embeddings(cfg: RunConfig, bench, task_indices) -> torch.Tensor:
     # a task's embedding does not depend on how long the stream is
     suite = encoder.encode([bench.task(k).language for k in range(bench.n_tasks)])
     return standardize_over_suite(suite)[task_indices]
+
+
+def train_command(cfg: RunConfig, out: Path) -> str:
+    """A ``spread train`` command that makes this run: its preset, and each key that differs from it."""
+    preset = make_preset(cfg.preset, cfg.benchmark, cfg.algo.name, cfg.seed).to_dict()
+    words = ["spread", "train", "--benchmark", cfg.benchmark, "--algo", cfg.algo.name]
+    words += ["--seed", str(cfg.seed), "--preset", cfg.preset, "--out", str(out)]
+    for section, values in cfg.to_dict().items():
+        if not isinstance(values, dict):
+            continue
+        for key, value in values.items():
+            if value != preset[section][key] and value is not None:
+                text = str(value).lower() if isinstance(value, bool) else str(value)
+                words.append(f"{section}.{key}={text}")
+    return shlex.join(words)
 
 
 def versions() -> dict[str, str]:
@@ -219,8 +241,13 @@ class Trainer:
                 )
 
     def _load_data(self) -> None:
+        from spread.models.text import get_text_encoder
+
         cfg = self.cfg
-        embeddings = task_embeddings(cfg, self.bench, self.task_order)
+        encoder = get_text_encoder(cfg.policy.text_encoder)
+        embeddings = task_embeddings(cfg, self.bench, self.task_order, encoder)
+        # every task's, for the final policy's folder: the stream's rows are the vectors above
+        self.suite_embeddings = task_embeddings(cfg, self.bench, range(self.bench.n_tasks), encoder)
         demo_dir = resolve_demo_dir(cfg, self.out)
         paths = ensure_demos(
             self.bench, demo_dir, self.task_order, cfg.data.n_demos, cfg.data.image_size, cfg.log.progress
@@ -578,6 +605,8 @@ class Trainer:
         state = self._restore()
         if self.results["status"] == "complete":
             self.write_results()  # a damaged or deleted results.json comes back from the checkpoint
+            if not (self.out / FINAL_POLICY_DIR / CONFIG_FILE).is_file():
+                self._save_final_policy()  # and so does the final policy's folder
             return self.results
         if state is not None:
             self.results["timings"]["resumed"] = self.results["timings"].get("resumed", 0) + 1
@@ -597,6 +626,7 @@ class Trainer:
             self.results["timings"]["total_s"] = self.results["timings"].get("total_s", 0.0)
             self.results["timings"]["total_s"] += time.perf_counter() - started
             self.write_results()
+            self._save_final_policy()
             self._checkpoint({"stage": len(self.stages), "epoch": -1, "best_score": -1.0, "best_epoch": 0})
         finally:
             self.logger.close()
@@ -762,6 +792,22 @@ class Trainer:
             for name, value in representation_drift(self.probe_latents, latents).items():
                 self.results["drift"].setdefault(name, []).append(value)
         self.probe_latents = latents
+
+    def _save_final_policy(self) -> None:
+        """RUN/policy/: the final policy as a folder that stands alone (spread.models.pretrained)."""
+        if self.method.adapts_policy_per_task:
+            return  # PackNet acts with a weight mask per task, which a policy folder does not hold
+        self.policy.save_pretrained(
+            self.out / FINAL_POLICY_DIR,
+            benchmark=self.cfg.benchmark,
+            tasks=self.bench.tasks,
+            task_embeddings=self.suite_embeddings,
+            text_encoder=self.cfg.policy.text_encoder,
+            text_norm=self.cfg.policy.text_norm,
+            image_convention=self.bench.image_convention,
+            results=self.results,
+            command=train_command(self.cfg, self.out),
+        )
 
     def _metrics(self) -> dict:
         from spread.metrics import lifelong_metrics
