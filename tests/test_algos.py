@@ -115,6 +115,7 @@ def test_replay_doubles_the_batch_with_old_windows():
 
 def test_spread_with_all_weights_zero_equals_er():
     zero = ["algo.lambda_image=0", "algo.lambda_text=0", "algo.lambda_extra=0", "algo.lambda_policy=0"]
+    zero.append("algo.memory_selection=first")  # ER's (under `paper` SPREAD's own is uniform)
     spread_policy, _, _, spread_log = run_two_stages("spread", zero)
     er_policy, _, _, er_log = run_two_stages("er")
     assert set(spread_log[1]) == {"bc"}
@@ -367,10 +368,11 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
         config.validate(config.make_preset("smoke", "tabletop_object", "no_such_method"))
 
 
-def test_only_packnet_adapts_the_policy_per_task_at_evaluation():
-    """Tools that evaluate a saved policy (report videos, probe_policy) refuse such a method."""
+def test_only_packnet_and_the_skill_methods_adapt_the_policy_at_evaluation():
+    """Tools that evaluate a saved policy (report videos, probe_policy) refuse such a method; BUDS and
+    LOTUS act through their hierarchical policy, not the saved flat one."""
     adapting = {name for name in method_names() if build_method(AlgoConfig(name=name)).adapts_policy_per_task}
-    assert adapting == {"packnet"}
+    assert adapting == {"packnet", "lotus", "buds"}
 
 
 def test_feature_reduction_mean_divides_eq2_by_every_element():

@@ -37,6 +37,8 @@ EXPECTED_KEYS = {
     "packnet": {"prune_fraction", "post_prune_epochs"},
     "m2distill": REPLAY | DISTILLATION,  # M2Distill fixes the distance (L2) and keeps every sample
     "spread": REPLAY | DISTILLATION | {"distill_kind", "top_fraction"},
+    "lotus": {f.name for f in dataclasses.fields(S.SkillSettings)},
+    "buds": {f.name for f in dataclasses.fields(S.SkillSettings)},
 }
 
 
@@ -152,6 +154,20 @@ def test_algo_config_is_every_group_flat_with_the_previous_defaults():
         "policy_reduction": "mean",
         "teacher_mode": "eval",
         "distill_on": "batch",
+        # SkillSettings (BUDS, LOTUS): LOTUS's code and README values
+        "skill_features": "pixels",
+        "agglomeration_step": 10,
+        "skill_k": 2,
+        "skill_min_length": 30,
+        "skill_footprint_scale": 0.01,
+        "subgoal_horizon": 30,
+        "skill_epochs": 50,
+        "skill_steps_per_epoch": 0,
+        "skill_batch_size": 32,
+        "skill_lr": 1e-4,
+        "meta_lr": 1e-4,
+        "meta_every": 5,
+        "replay_demos": 1,
     }
     got = dataclasses.asdict(AlgoConfig())
     assert got == defaults

@@ -25,6 +25,7 @@ PolicyReduction = Literal["mean", "sum"]
 TeacherMode = Literal["eval", "train_stats"]
 DistillOn = Literal["batch", "replay"]
 DistillKind = Literal["subspace", "l2"]
+StepFeatureName = Literal["pixels", "dinov2"]
 
 
 def setting(
@@ -129,6 +130,31 @@ class SpreadSettings:
     )
 
 
+@dataclass
+class SkillSettings:
+    """skill discovery and hierarchical policy (BUDS, LOTUS; defaults from LOTUS's code and README)"""
+
+    skill_features: StepFeatureName = setting(
+        "pixels",
+        "per-step features of skill discovery: pixels = pooled pixels + proprioception (offline), "
+        "dinov2 = LOTUS's DINOv2 ViT-B/14 features (needs transformers and its weights)",
+    )
+    agglomeration_step: int = setting(10, "frames per leaf of the agglomeration tree", min=1)
+    skill_k: int = setting(2, "K of the spectral clustering of segments into skills", min=1, max=20)
+    skill_min_length: int = setting(
+        30, "a skill whose segments average fewer frames is dissolved into its neighbours", min=0
+    )
+    skill_footprint_scale: float = setting(0.01, "scale of the segment footprints (rbf affinity)", min=0)
+    subgoal_horizon: int = setting(30, "frames from a window's last step to its subgoal", min=0)
+    skill_epochs: int = setting(50, "epochs of each sub-skill policy a stage trains", min=0)
+    skill_steps_per_epoch: int = setting(0, "batches per sub-skill epoch; 0 = a full pass", min=0)
+    skill_batch_size: int = setting(32, "windows per sub-skill batch", min=1)
+    skill_lr: float = setting(1e-4, "AdamW learning rate of the sub-skill policies", min=0, min_open=True)
+    meta_lr: float = setting(1e-4, "AdamW learning rate of the meta-controller", min=0, min_open=True)
+    meta_every: int = setting(5, "steps between the meta-controller's decisions when acting", min=1)
+    replay_demos: int = setting(1, "demonstrations of every old task replayed (LOTUS: 1)", min=0)
+
+
 # Every group, in the order of the ``algo`` section's keys
 SETTINGS_GROUPS: tuple[type, ...] = (
     ReplaySettings,
@@ -136,6 +162,7 @@ SETTINGS_GROUPS: tuple[type, ...] = (
     PackNetSettings,
     DistillationSettings,
     SpreadSettings,
+    SkillSettings,
 )
 
 

@@ -264,6 +264,7 @@ _QUICK: dict[str, Any] = {
     "algo.lambda_text": PAPER_WEIGHTS["object"][1],
     "algo.lambda_extra": PAPER_WEIGHTS["object"][1],
     "algo.ewc_lambda": 5000.0,  # LIBERO's 50000 learnt nothing new here
+    "algo.skill_epochs": 25,  # BUDS / LOTUS: their sub-skills train as many epochs as a task
     "algo.post_prune_epochs": 3,
     "train.n_epochs": 25,
     "train.lr": 3e-3,
@@ -322,6 +323,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "algo.replay_batch_size": 4,
         "algo.post_prune_epochs": 1,
         "algo.policy_samples": 4,
+        "algo.skill_epochs": 1,
+        "algo.skill_steps_per_epoch": 2,
         "train.n_epochs": 1,
         "train.batch_size": 4,
         "train.max_steps_per_epoch": 2,
@@ -617,7 +620,7 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
     path = Path(run_dir) / "config.json"
     try:
         data = json.loads(path.read_bytes())
-    except (OSError, ValueError) as exc:  # missing, unreadable, not UTF-8, not JSON
+    except (OSError, ValueError, RecursionError) as exc:  # missing, unreadable, not UTF-8, not JSON
         raise ConfigError(f"{path}: not a readable JSON file ({exc})") from None
     try:
         if not isinstance(data, dict):
