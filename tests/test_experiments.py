@@ -53,9 +53,7 @@ def test_check_validation_lists_every_method_and_each_criterion(grid):
 
 def test_check_validation_gives_the_selection_score_beside_c_kk(grid):
     script = load_script("check_validation")
-    results = json.loads(
-        (grid / "tabletop_object" / "sequential" / "seed0" / "results.json").read_text()
-    )
+    results = json.loads((grid / "tabletop_object" / "sequential" / "seed0" / "results.json").read_text())
     selected = np.mean([max(curve) for curve in results["curves"]])
     fresh = np.mean([row[k] for k, row in enumerate(results["success_matrix"])])
     row = next(line for line in script.check(grid)[0] if line.startswith("| Sequential |"))

@@ -140,7 +140,7 @@ def test_run_dir_layout_and_tags(tmp_path: Path) -> None:
         ({"algos": ["magic"]}, "unknown method 'magic'"),
         ({"preset": "huge"}, "unknown preset 'huge'"),
         ({"seeds": [0, 0]}, "repeats a seed"),
-        ({"seeds": 0}, "count must be >= 1"),
+        ({"seeds": 0}, r"count must be in \[1, 10000\]"),
         ({"seeds": ["a"]}, "not a non-negative integer"),
         ({"overrides": ["norank"]}, "not of the form key=value"),
         ({"overrides": ["=3"]}, "not a dotted config key"),

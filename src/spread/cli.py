@@ -8,8 +8,8 @@ The project's own errors (every exception class defined in a ``spread`` module: 
 CheckpointError, DemoFileError, RunLockError, ...) reach the user as one line,
 ``spread <cmd>: error: <message>``, and exit status 2; ``--debug`` (before or after the command) or
 ``SPREAD_DEBUG=1`` shows the traceback instead. So does a disk that is full, read-only or not ours
-to write (an OSError such as ENOSPC or EROFS): the user's to fix, not a bug. Any other exception is a
-bug and keeps its traceback.
+to write (an OSError such as ENOSPC or EROFS), and a path no file system can look up (ENAMETOOLONG,
+ELOOP): the user's to fix, not a bug. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -54,6 +54,15 @@ DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, e
 def is_disk_error(exc: BaseException) -> bool:
     """A write the disk refused (full, read-only, no permission), from any library."""
     return isinstance(exc, OSError) and exc.errno in DISK_ERRNOS
+
+
+# a path no file system resolves: one the user typed (a name too long, a symlink loop), never the code's
+PATH_ERRNOS = frozenset({errno.ENAMETOOLONG, errno.ELOOP})
+
+
+def is_path_error(exc: BaseException) -> bool:
+    """A path that cannot be looked up at all (ENAMETOOLONG, ELOOP), from any library."""
+    return isinstance(exc, OSError) and exc.errno in PATH_ERRNOS
 
 
 _default_formatwarning = warnings.formatwarning
@@ -123,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"spread {name}: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
-        if debug_enabled() or not (is_project_error(exc) or is_disk_error(exc)):
+        if debug_enabled() or not (is_project_error(exc) or is_disk_error(exc) or is_path_error(exc)):
             raise
         status = getattr(exc, "exit_status", 2)  # a stop on request (a signal) is not an error
         message = " ".join(str(exc).split())  # h5py's messages span lines

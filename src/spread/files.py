@@ -36,17 +36,23 @@ class RunWriteError(OSError):
 
 
 class NotAFolderError(ValueError):
-    """A folder to write into (``--out``) that is a file, or lies under one; names the file."""
+    """A folder to write into (``--out``) that is a file, or lies under one, or that no file system
+    takes (a name too long); names the file."""
 
 
 def check_folder(folder: Path | str) -> None:
     """Refuse ``folder`` before anything is written when it, or a folder above it, is a file (mkdir
-    would say only FileExistsError or NotADirectoryError, naming neither which nor why)."""
+    would say only FileExistsError or NotADirectoryError, naming neither which nor why), or when
+    its name cannot be looked up at all (too long, a symlink loop)."""
     folder = Path(folder)
     for path in (folder, *folder.parents):
-        if path.is_dir():
-            return
-        if path.exists():
+        try:
+            if path.is_dir():
+                return
+            exists = path.exists()
+        except OSError as exc:  # ENAMETOOLONG, ELOOP: is_dir() passes only "no such file" as False
+            raise NotAFolderError(f"{folder} cannot be a folder: {exc.strerror or exc}") from None
+        if exists:
             where = "" if path == folder else f" lies under {path}, which"
             raise NotAFolderError(f"{folder}{where} is a file, not a folder")
 

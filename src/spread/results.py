@@ -108,6 +108,11 @@ def _require(data: dict, key: str, path: Path, kind: type | tuple[type, ...]):
     return value
 
 
+def _is_index(value) -> bool:
+    """A non-negative integer (a task index or count), not a boolean."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def _kind_name(kind) -> str:
     kinds = kind if isinstance(kind, tuple) else (kind,)
     return " or ".join(k.__name__ for k in kinds)
@@ -141,14 +146,17 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     if status not in STATUSES:
         raise ResultsError(path, "status", f"expected one of {STATUSES}, got {status!r}")
     protocol_raw = _require(data, "protocol", path, dict)
-    protocol = Protocol(
-        name=_require(protocol_raw, "name", path, str),
-        n_pretrain=int(protocol_raw.get("n_pretrain", 0) or 0),
-    )
+    n_pretrain = protocol_raw.get("n_pretrain", 0) or 0
+    if not _is_index(n_pretrain):
+        raise ResultsError(path, "protocol.n_pretrain", f"expected a task count, got {n_pretrain!r}")
+    protocol = Protocol(name=_require(protocol_raw, "name", path, str), n_pretrain=n_pretrain)
     task_order = _require(data, "task_order", path, list)
     n_tasks = len(task_order)
     if n_tasks == 0:
         raise ResultsError(path, "task_order", "empty task stream")
+    for k, task in enumerate(task_order):
+        if not _is_index(task):
+            raise ResultsError(path, f"task_order[{k}]", f"expected a task index, got {task!r}")
     tasks = _require(data, "tasks", path, list)
     if len(tasks) != n_tasks:
         raise ResultsError(path, "tasks", f"{len(tasks)} entries for a stream of {n_tasks} tasks")
@@ -216,7 +224,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
         protocol=protocol,
         model_selection=_require(data, "model_selection", path, str),
         config=_require(data, "config", path, dict),
-        task_order=[int(t) for t in task_order],
+        task_order=list(task_order),
         tasks=tasks,
         success_matrix=checked_matrix,
         curves=curves,
@@ -239,6 +247,8 @@ def read_results(path: Path | str) -> RunResult:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise ResultsError(path, None, f"not valid JSON ({err.msg} at line {err.lineno})") from err
+    except RecursionError:  # arrays or objects nested deeper than the decoder recurses
+        raise ResultsError(path, None, "not valid JSON (nested too deep)") from None
     if digest_matches(data) is False:
         raise ResultsError(path, DIGEST_KEY, f"{CHANGED} (rerunning the run's command restores it)")
     return parse_results(data, path)

@@ -40,6 +40,7 @@ from spread.results import RESULTS_FILE, ResultsError, read_results
 
 REQUEST_FILE = "sweep_request.json"  # what the sweep asked of a run folder, to recognise it again
 DEFAULT_TAG = "default"
+MAX_SEED_COUNT = 10_000  # a grid larger than this is a typo, not a plan
 MAX_TAG_LENGTH = 80
 GRID_KEYS = ("benchmarks", "algos", "seeds", "preset", "overrides", "variants")
 
@@ -148,8 +149,8 @@ def _names(value: Any, what: str) -> tuple[str, ...]:
 
 def _seeds(value: Any) -> tuple[int, ...]:
     if isinstance(value, int) and not isinstance(value, bool):
-        if value < 1:
-            raise SweepError(f"seeds: a count must be >= 1, got {value}")
+        if not 1 <= value <= MAX_SEED_COUNT:
+            raise SweepError(f"seeds: a count must be in [1, {MAX_SEED_COUNT}], got {value}")
         return tuple(range(value))
     if not isinstance(value, list | tuple) or not value:
         raise SweepError(f"seeds must be a count or a non-empty list of integers, got {value!r}")
@@ -240,6 +241,8 @@ def load_grid_file(path: Path | str) -> dict[str, Any]:
         text = path.read_text()
     except OSError as err:
         raise SweepError(f"{path}: cannot read the grid file ({err.strerror or err})") from err
+    except UnicodeDecodeError as err:
+        raise SweepError(f"{path}: not a text file (not UTF-8 at byte {err.start})") from None
     if path.suffix in (".yaml", ".yml"):
         try:
             import yaml
@@ -250,12 +253,14 @@ def load_grid_file(path: Path | str) -> dict[str, Any]:
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as err:
-            raise SweepError(f"{path}: not valid YAML ({err})") from err
+            raise SweepError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from err
     else:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise SweepError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from err
+        except RecursionError:
+            raise SweepError(f"{path}: not a grid file (nested too deep)") from None
     if not isinstance(data, dict):
         raise SweepError(f"{path}: a grid file is a mapping with keys {', '.join(GRID_KEYS)}")
     unknown = set(data) - set(GRID_KEYS)

@@ -40,7 +40,7 @@ import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
-from spread.files import check_folder, waiting_lock
+from spread.files import check_folder, make_dir, waiting_lock
 from spread.signals import StoppedBySignal, StopRequest
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
@@ -54,6 +54,11 @@ class ExpertFailure(RuntimeError):
 
 class RecordingError(RuntimeError):
     """Recording one task's demos failed in a worker process; names the task and the cause."""
+
+
+class RecordingRequestError(ValueError, IndexError):
+    """A recording that cannot be asked for: an unknown benchmark or task, num_demos < 1, ... (an
+    IndexError too, for an unknown task, as ``bench.task`` raises)."""
 
 
 class RecordingStopped(StoppedBySignal):
@@ -334,14 +339,17 @@ def record_demos(
     from tqdm.auto import tqdm
 
     tasks = list(range(bench.n_tasks)) if tasks is None else [int(k) for k in tasks]
-    for k in tasks:
-        bench.task(k)  # unknown task index -> IndexError before any work
+    unknown = [k for k in tasks if not 0 <= k < bench.n_tasks]
+    if unknown:  # before any work
+        raise RecordingRequestError(
+            f"{bench.name} has tasks 0..{bench.n_tasks - 1}; asked for {', '.join(map(str, unknown))}"
+        )
     if num_demos < 1 or image_size < 8 or workers < 0:
-        raise ValueError(f"need num_demos >= 1, image_size >= 8, workers >= 0; got {num_demos}, "
-                         f"{image_size}, {workers}")  # fmt: skip
+        raise RecordingRequestError(f"need num_demos >= 1, image_size >= 8, workers >= 0; got {num_demos}, "
+                                    f"{image_size}, {workers}")  # fmt: skip
     out_dir = Path(out_dir)
     check_folder(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_dir(out_dir)  # a folder it cannot make (read-only, missing in /proc): RunWriteError, one line
     kwargs = dict(
         image_size=image_size, seed=seed, max_attempts=max_attempts, min_success_rate=min_success_rate
     )
@@ -433,8 +441,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spread.benchmarks import get_benchmark
+    from spread.benchmarks import BENCHMARK_NAMES, get_benchmark
 
+    if args.benchmark not in BENCHMARK_NAMES:  # get_benchmark's ValueError would be a traceback
+        raise RecordingRequestError(
+            f"unknown benchmark {args.benchmark!r}; choose from {', '.join(BENCHMARK_NAMES)}"
+        )
     bench = get_benchmark(args.benchmark)
     tasks = args.tasks if args.tasks is not None else list(range(bench.n_tasks))
     workers = args.workers if args.workers is not None else min(len(tasks), os.cpu_count() or 1)

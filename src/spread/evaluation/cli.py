@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import re
 import sys
 import time
 import warnings
@@ -75,6 +76,13 @@ def _non_negative(text: str) -> int:
     return _at_least(text, 0)
 
 
+def _device(text: str) -> str:
+    """The config's device.device rule: auto, cpu, cuda or cuda:N (torch.device's error: a traceback)."""
+    if text in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", text):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: choose from auto, cpu, cuda, cuda:N")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("policy", type=Path, metavar="POLICY", help="a run folder or its policies/stage_<k>")
     parser.add_argument("--benchmark", help="benchmark to evaluate on (default: the run's)")
@@ -107,7 +115,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "benchmark's horizon)",
     )
     parser.add_argument("--videos", action="store_true", help="one mp4 per task of a success and a failure")
-    parser.add_argument("--device", default="cpu", help="torch device of the policy: cpu, cuda, auto")
+    parser.add_argument(
+        "--device", type=_device, default="cpu", help="torch device of the policy: cpu, cuda, cuda:N, auto"
+    )
     parser.add_argument("--out", type=Path, help="folder for eval.json (default: RUN/eval/<benchmark>_...)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -148,15 +158,31 @@ def locate_policy(path: Path) -> SavedPolicy:
     return SavedPolicy(stage_policy_dir(path, stages[-1]), path, stages[-1])
 
 
+def _is_index(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def _read_results(run_dir: Path) -> dict:
     path = run_dir / "results.json"
     try:
         results = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EvalError(f"{path}: unreadable ({exc}); the run's task stream is read from it") from None
+    except (OSError, ValueError, RecursionError) as exc:  # missing, not UTF-8, not JSON, nested too deep
+        reason = "nested too deep" if isinstance(exc, RecursionError) else exc
+        raise EvalError(f"{path}: unreadable ({reason}); the run's task stream is read from it") from None
+    if not isinstance(results, dict):
+        raise EvalError(f"{path} holds a {type(results).__name__}, not a run's results.json (an object)")
     missing = [key for key in ("task_order", "stages", "success_matrix") if key not in results]
     if missing:
         raise EvalError(f"{path} lacks {missing}: not a run's results.json")
+    order, stages = results["task_order"], results["stages"]
+    if not isinstance(order, list) or not all(map(_is_index, order)):
+        raise EvalError(f"{path}: task_order must be a list of task indices, got {order!r}")
+    if not isinstance(stages, list) or not all(
+        isinstance(stage, list) and all(_is_index(p) and p < len(order) for p in stage) for stage in stages
+    ):
+        raise EvalError(f"{path}: stages must be lists of positions in task_order, got {stages!r}")
+    if not isinstance(results["success_matrix"], list):
+        raise EvalError(f"{path}: success_matrix must be a list of rows")
     return results
 
 

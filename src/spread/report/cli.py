@@ -28,9 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from spread.cli import debug_enabled
+    from spread.files import check_folder
     from spread.report.build import build_report
     from spread.results import ResultsError
 
+    check_folder(args.out)  # a file, or under one: one line (NotAFolderError), before any run is read
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = _print_warning

@@ -39,7 +39,7 @@ def run_evaluations(run_dir: Path) -> tuple[list[Evaluation], list[str]]:
             status, tasks, stage = record["status"], record["tasks"], int(record["stage"])
             if not all(isinstance(t, dict) and {"index", "successes"} <= t.keys() for t in tasks):
                 raise KeyError("tasks[]: index or successes")
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
             notes.append(f"{path}: not a readable eval.json ({type(exc).__name__}: {exc}); left out")
             continue
         if status != "complete":

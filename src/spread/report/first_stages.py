@@ -21,7 +21,7 @@ def _shares_first_stage(run: RunResult) -> bool:
     try:
         algo = from_dict({"algo": {**run.config.get("algo", {}), "name": run.algo}}).algo
         return build_method(algo).shares_first_stage
-    except (ConfigError, TypeError):  # a config of other code: nothing to compare it with
+    except (ConfigError, TypeError, ValueError):  # a config of other code, or edited: nothing to compare
         return False
 
 
@@ -31,7 +31,10 @@ def _training_config(run: RunResult) -> dict:
     from spread.training.first_stage import first_stage_config
     from spread.training.run_folder import with_defaults
 
-    return first_stage_config(with_defaults(first_stage_config(run.config)))
+    try:
+        return first_stage_config(with_defaults(first_stage_config(run.config)))
+    except (AttributeError, TypeError):  # a section edited into a number: compared as written
+        return run.config
 
 
 def _trained_on(run: RunResult) -> str:

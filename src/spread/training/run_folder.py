@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from spread.files import atomic_write_json, check_folder
+from spread.files import atomic_write_json, check_folder, make_dir
 from spread.training.config import ConfigError, from_dict
 from spread.training.run_lock import RunLock
 
@@ -50,7 +50,7 @@ def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None
                     target.unlink()
     elif (out / "results.json").exists() and not force:
         raise RunFolderError(f"{out} has a results.json but no config.json; pass --force to overwrite it")
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     atomic_write_json(config_path, resolved)
 
 

@@ -17,6 +17,8 @@ import time
 import warnings
 from pathlib import Path
 
+from spread.files import make_dir
+
 LOCK_NAME = ".lock"
 
 
@@ -35,7 +37,7 @@ class RunLock:
     def acquire(self) -> RunLock:
         if self._fd is not None:
             return self
-        self.out.mkdir(parents=True, exist_ok=True)
+        make_dir(self.out)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
