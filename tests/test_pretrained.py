@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shlex
+import shutil
 from pathlib import Path
 
 import pytest
@@ -160,3 +161,24 @@ def test_a_hub_id_that_cannot_be_fetched_or_a_missing_folder_is_one_clear_line(t
         PretrainedPolicyError, match=r"/gone/policy: no such policy folder \(nor a Hugging Face"
     ):
         ResNetTPolicy.from_pretrained(tmp_path / "gone" / "policy")
+
+
+def test_spread_eval_takes_the_policy_folder_copied_anywhere(run_dir, tmp_path, capsys):
+    """The folder alone evaluates as the run folder does (same states, seeds, embeddings, weights)."""
+    from spread.cli import main
+
+    copy = tmp_path / "elsewhere" / "policy"
+    shutil.copytree(run_dir / "policy", copy)
+    args = ["--episodes", "2", "--workers", "0", "--no-progress"]
+    assert main(["eval", str(copy), "--out", str(tmp_path / "a"), *args]) == 0
+    assert main(["eval", str(run_dir), "--out", str(tmp_path / "b"), *args]) == 0
+    a, b = (json.loads((tmp_path / name / "eval.json").read_text()) for name in "ab")
+    assert [t["successes"] for t in a["tasks"]] == [t["successes"] for t in b["tasks"]]
+    assert a["policy_sha256"] == b["policy_sha256"] and len(a["tasks"]) == 2
+    meta = json.loads((copy / "config.json").read_text())
+    del meta["training"]
+    (copy / "config.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(["eval", str(copy), "--out", str(tmp_path / "c"), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "names no training run" in err and "\n" not in err

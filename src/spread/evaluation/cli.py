@@ -84,7 +84,10 @@ def _device(text: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("policy", type=Path, metavar="POLICY", help="a run folder or its policies/stage_<k>")
+    parser.add_argument(
+        "policy", type=Path, metavar="POLICY",
+        help="a run folder, its policies/stage_<k>, or a policy folder (RUN/policy) copied anywhere",
+    )  # fmt: skip
     parser.add_argument("--benchmark", help="benchmark to evaluate on (default: the run's)")
     parser.add_argument(
         "--tasks",
@@ -127,9 +130,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class SavedPolicy:
-    folder: Path  # policies/stage_<k>
-    run_dir: Path
+    folder: Path  # policies/stage_<k>, or a policy folder that stands alone
+    run_dir: Path  # the run (for a policy folder: the folder itself)
     stage: int
+    pretrained: Any = None  # a PretrainedPolicy, for a folder that stands alone
 
 
 NEEDS_RUN = (
@@ -140,11 +144,16 @@ NEEDS_RUN = (
 
 def locate_policy(path: Path) -> SavedPolicy:
     """The policy folder, run folder and stage POLICY names (a run folder: its last saved stage)."""
+    from spread.models.pretrained import PretrainedPolicy, is_policy_folder
     from spread.training.checkpoint import saved_policy_stages, stage_policy_dir
 
     path = Path(path)
     if not path.is_dir():
         raise EvalError(f"{path}: no such folder; POLICY is a run folder or its policies/stage_<k>")
+    if is_policy_folder(path):  # RUN/policy/, copied anywhere: it carries its run's config and stream
+        pretrained = PretrainedPolicy.from_pretrained(path)
+        stages = (pretrained.meta.get("training") or {}).get("stages") or []
+        return SavedPolicy(path, path, len(stages) - 1, pretrained)
     if (path / "model.safetensors").is_file():
         run_dir, stage = path.parent.parent, path.name.removeprefix("stage_")
         if path.parent.name != "policies" or not stage.isdigit() or not (run_dir / "config.json").is_file():
@@ -371,14 +380,38 @@ class Plan:
     n_workers: int
 
 
+def _pretrained_run(saved: SavedPolicy) -> tuple[Any, dict]:
+    """The run config and the stream of a policy folder that stands alone (its config.json's
+    ``training``), validated as a run folder's are."""
+    from spread.training.config import ConfigError, from_dict, validate
+
+    training = saved.pretrained.meta.get("training") or {}
+    path = saved.folder / "config.json"
+    if not isinstance(training.get("config"), dict) or not training.get("stages"):
+        raise EvalError(
+            f"{path} names no training run (training.config, training.stages); use it from Python"
+        )
+    try:
+        cfg = from_dict(training["config"])
+        validate(cfg)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise EvalError(f"{path}: training.config: {exc}") from None
+    if cfg.benchmark != saved.pretrained.benchmark:
+        raise EvalError(f"{path}: trained on {cfg.benchmark} but saved for {saved.pretrained.benchmark}")
+    return cfg, {key: training.get(key) for key in ("task_order", "stages", "success_matrix")}
+
+
 def plan_evaluation(args: argparse.Namespace) -> Plan:
     from spread.algos import build_method
     from spread.benchmarks import BENCHMARK_NAMES, get_benchmark
     from spread.training.config import load_run_config
 
     saved = locate_policy(args.policy)
-    cfg = load_run_config(saved.run_dir)  # validated: a hand-edited value is refused here, in one line
-    results = _read_results(saved.run_dir)
+    if saved.pretrained is None:
+        cfg = load_run_config(saved.run_dir)  # validated: a hand-edited value is refused here, in one line
+        results = _read_results(saved.run_dir)
+    else:
+        cfg, results = _pretrained_run(saved)
     if build_method(cfg.algo).adapts_policy_per_task:
         raise EvalError(
             f"{cfg.algo.name} evaluates each task with its own version of the policy (PackNet: a weight "
@@ -484,11 +517,17 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
     check_folder(out)
     own_order = plan.results["task_order"] if bench.name == cfg.benchmark else None
-    embeddings = embeddings_for(cfg, bench, plan.tasks, own_order)
+    if saved.pretrained is not None and own_order is not None:  # the folder's own rows, no encoder
+        embeddings = {k: saved.pretrained.embedding(k) for k in plan.tasks}
+    else:
+        embeddings = embeddings_for(cfg, bench, plan.tasks, own_order)
     device_cfg = copy.deepcopy(cfg)
     device_cfg.device.device = args.device
     device = resolve_device(device_cfg)
-    policy = load_policy(saved.folder, device)
+    if saved.pretrained is not None:
+        policy = saved.pretrained.policy.to(device)
+    else:
+        policy = load_policy(saved.folder, device)
     text_dim = int(embeddings[plan.tasks[0]].shape[-1])
     lock = RunLock(out)
     written = 0  # tasks in OUT/eval.json, read by what a stop by a signal says was kept

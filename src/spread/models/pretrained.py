@@ -131,10 +131,20 @@ def write_folder(folder: str | Path, policy: torch.nn.Module, meta: Mapping[str,
 def training_summary(results: Mapping[str, Any], command: str | None = None) -> dict[str, Any]:
     """What a run's results.json says about the policy it ended with."""
     metrics = results.get("metrics") or {}
-    summary = {key: results.get(key) for key in ("algo", "seed", "preset", "task_order", "success_matrix")}
+    keys = ("algo", "seed", "preset", "task_order", "stages", "success_matrix", "config")
+    summary = {key: results.get(key) for key in keys}  # the config: `spread eval` evaluates as the run did
     summary.update({key: metrics.get(key) for key in ("fwt", "nbt", "auc")})
     summary["command"] = command
     return summary
+
+
+def is_policy_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a policy saved by ``save_pretrained`` (its config.json says so)."""
+    try:
+        meta = json.loads((Path(folder) / CONFIG_FILE).read_text())
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FORMAT
 
 
 def _percent(value) -> str:
