@@ -65,8 +65,24 @@ def test_overrides_are_parsed_to_the_field_type():
     ],
 )
 def test_bad_values_are_refused_with_the_key_named(override, message):
+    method = "packnet" if override.startswith("algo.prune") else "spread"  # a method that reads it
     with pytest.raises(ConfigError, match=message):
-        resolve_config("tabletop_object", "spread", overrides=[override])
+        resolve_config("tabletop_object", method, overrides=[override])
+
+
+@pytest.mark.parametrize(
+    "algo, override, readers",
+    [("spread", "algo.ewc_lambda=1", "ewc"), ("er", "algo.rank=16", "m2distill, spread"),
+     ("sequential", "algo.n_memories=5", "er, m2distill, spread")],
+)  # fmt: skip
+def test_another_methods_key_is_refused_naming_who_reads_it(algo, override, readers):
+    key = override.split("=")[0]
+    with pytest.raises(ConfigError, match=f"{key} is read by {readers}, not by {algo}"):
+        resolve_config("tabletop_object", algo, overrides=[override])
+    config = resolve_config("tabletop_object", algo).to_dict()["algo"]  # config.json: its own keys
+    from spread.algos import method_keys
+
+    assert set(config) == method_keys(algo) and key.removeprefix("algo.") not in config
 
 
 @pytest.mark.parametrize(
@@ -198,3 +214,23 @@ def test_long_preset_curves_have_at_least_three_evaluated_epochs_after_the_zero_
     n_epochs = cfg.train.n_epochs
     epochs = [e for e in range(n_epochs + 1) if is_eval_epoch(e, n_epochs, cfg.eval.every)]
     assert epochs[0] == 0 and len(epochs) >= 4, epochs
+
+
+def test_an_old_run_folder_with_every_methods_keys_still_resumes(tmp_path):
+    """config.json before issue 41 held all 19 algo keys for every method: reading one keeps its
+    method's, and the same run resumes in that folder."""
+    from pathlib import Path
+
+    from spread.algos import method_keys
+    from spread.training.config import from_dict
+    from spread.training.run_folder import prepare_run_folder
+
+    archived = Path(__file__).parent.parent / "docs" / "results" / "grid22"
+    old = json.loads(next(archived.rglob("er/*/seed0/results.json")).read_text())["config"]
+    assert "rank" in old["algo"]  # the old shape: SPREAD's keys in an ER run
+    migrated = from_dict(old).to_dict()
+    assert set(migrated["algo"]) == method_keys("er")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text(json.dumps(old))
+    prepare_run_folder(tmp_path / "run", migrated, force=False)  # the same run: no RunFolderError
+    assert set(json.loads((tmp_path / "run" / "config.json").read_text())["algo"]) == method_keys("er")

@@ -193,13 +193,14 @@ FIELDS = [(g, f) for g in S.SETTINGS_GROUPS for f in dataclasses.fields(g)]
 def test_every_declared_choice_and_range_is_enforced(group, field):
     """From the declarations alone: a value outside is refused, the edges inside are accepted."""
     key = f"algo.{field.name}"
+    method = next(name for name in method_names() if group in method_settings(name))  # one that reads it
     options = S.choices(S.field_types(group)[field.name])
     if options is not None:
         for option in options:
-            resolve_config("tabletop_object", "spread", overrides=[f"{key}={option}"])
+            resolve_config("tabletop_object", method, overrides=[f"{key}={option}"])
         listed = ", ".join(options)
         with pytest.raises(ConfigError, match=f"{key}='bogus' is not valid; choose from {listed}$"):
-            resolve_config("tabletop_object", "spread", overrides=[f"{key}=bogus"])
+            resolve_config("tabletop_object", method, overrides=[f"{key}=bogus"])
         return
     low, high, low_open, high_open = S.value_range(field)
     is_int = S.field_types(group)[field.name] is int
@@ -212,7 +213,7 @@ def test_every_declared_choice_and_range_is_enforced(group, field):
             continue
         text = str(int(value) if is_int else float(value))
         with pytest.raises(ConfigError, match=rf"{key}=.* is out of range; valid range [\[(]"):
-            resolve_config("tabletop_object", "spread", overrides=[f"{key}={text}"])
+            resolve_config("tabletop_object", method, overrides=[f"{key}={text}"])
 
 
 def test_train_help_lists_each_methods_algo_keys_with_their_help(capsys):

@@ -238,8 +238,10 @@ def test_cli_dry_run_and_errors(tmp_path: Path, capsys) -> None:
         == 0
     )
     lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
-    assert len(lines) == 8 and all(line.startswith("new") for line in lines)
+    # ER reads no rank: its copy of the rank variant is its default run, listed once
+    assert len(lines) == 6 and all(line.startswith("new") for line in lines)
     assert any("algo.rank=8" in line and "seed1" in line for line in lines)
+    assert not any("/er/" in line and "rank" in line for line in lines)
     assert main(["sweep", "--benchmarks", "nope", "--algos", "er", "--out", str(tmp_path)]) == 2
     assert "unknown benchmark" in capsys.readouterr().err
 

@@ -198,14 +198,18 @@ def expand_grid(
     for benchmark in benchmarks:
         for variant in variants or [Variant()]:
             own = parse_overrides(variant.overrides)
-            merged = {**common, **own}
-            items = tuple(sorted(f"{k}={v}" for k, v in merged.items()))
-            variant_items = tuple(sorted(f"{k}={v}" for k, v in own.items() if common.get(k) != v))
             for algo in algos:
                 if variant.algos is not None and algo not in variant.algos:
                     continue
                 if variant.benchmarks is not None and benchmark not in variant.benchmarks:
                     continue
+                # an algo.* override goes to the methods that read it (a grid's lambda is not ER's)
+                reads = _reads(algo)
+                merged = {k: v for k, v in {**common, **own}.items() if reads(k)}
+                items = tuple(sorted(f"{k}={v}" for k, v in merged.items()))
+                variant_items = tuple(
+                    sorted(f"{k}={v}" for k, v in own.items() if common.get(k) != v and reads(k))
+                )
                 for seed in seeds:
                     spec = RunSpec(benchmark, algo, int(seed), preset, items, variant=variant_items)
                     if spec not in seen:
@@ -214,6 +218,16 @@ def expand_grid(
     if not specs:
         raise SweepError("the grid is empty: no variant applies to the given methods and benchmarks")
     return specs
+
+
+def _reads(algo: str):
+    """Whether method ``algo`` reads an override's key (every non-``algo`` key; unknown code: all)."""
+    try:
+        from spread.training.config import algo_keys_of
+    except ImportError:
+        return lambda key: True
+    keys = algo_keys_of(algo)
+    return lambda key: keys is None or not key.startswith("algo.") or key.removeprefix("algo.") in keys
 
 
 def _check_names(benchmarks: list[str], algos: list[str], preset: str) -> None:

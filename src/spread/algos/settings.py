@@ -117,6 +117,12 @@ class DistillationSettings:
         "replay = the replayed windows only (the teacher's forward then runs on those alone)",
     )
 
+    @staticmethod
+    def check(algo: Any) -> None:
+        """What the ranges cannot say (``algo``: the flat section): ValueError names the keys."""
+        if algo.distill_on == "replay" and algo.n_memories == 0:
+            raise ValueError("algo.distill_on=replay needs a replay memory; algo.n_memories is 0")
+
 
 @dataclass
 class SpreadSettings:
@@ -128,6 +134,14 @@ class SpreadSettings:
     top_fraction: float = setting(
         0.9, "M = floor(top_fraction * B) most confident teacher samples kept", min=0, max=1, min_open=True
     )
+
+    @staticmethod
+    def check(algo: Any) -> None:
+        if int(algo.top_fraction * algo.policy_samples) < 1:
+            raise ValueError(
+                f"algo.top_fraction={algo.top_fraction} x algo.policy_samples={algo.policy_samples} keeps "
+                "no sample; raise either so that floor(top_fraction * policy_samples) >= 1"
+            )
 
 
 @dataclass

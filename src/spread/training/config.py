@@ -13,7 +13,9 @@ Presets:
 
 The ``algo`` section is built from the settings groups the methods declare
 (spread/algos/settings.py): one flat dataclass of ``name`` and every group's fields, validated
-from their declarations (``Literal`` choices, ``setting`` ranges).
+from their declarations (``Literal`` choices, ``setting`` ranges, a group's own ``check``). A run's
+config.json holds its method's keys only, an override of another method's key is refused naming
+the methods that read it, and a preset's keys go to the methods that read them.
 """
 
 from __future__ import annotations
@@ -214,7 +216,12 @@ class RunConfig:
     log: LogConfig = field(default_factory=LogConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The config as config.json holds it: the ``algo`` section with its method's keys only."""
+        data = dataclasses.asdict(self)
+        keys = algo_keys_of(self.algo.name)
+        if keys is not None:
+            data["algo"] = {k: v for k, v in data["algo"].items() if k in keys}
+        return data
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -348,6 +355,34 @@ METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+def algo_keys_of(name: str) -> frozenset[str] | None:
+    """The ``algo`` keys method ``name`` reads (``name`` included); None for a method this code does
+    not know (an archived run of other code: all its keys are kept)."""
+    try:
+        from spread.algos import method_keys
+
+        return method_keys(name)
+    except (ImportError, ValueError):
+        return None
+
+
+def readers_of(leaf: str) -> list[str]:
+    """The methods that read ``algo.<leaf>``."""
+    from spread.algos import method_keys
+
+    return [name for name in algo_names() if leaf in method_keys(name)]
+
+
+def _check_read_by_method(cfg: RunConfig, key: str) -> None:
+    """An ``algo`` key the run's method does not read is refused: it would be silently ignored."""
+    leaf = key.removeprefix("algo.")
+    keys = algo_keys_of(cfg.algo.name)
+    if key.startswith("algo.") and keys is not None and leaf not in keys:
+        readers = readers_of(leaf)
+        who = f"read by {', '.join(readers)}" if readers else "read by no method"
+        raise ConfigError(f"{key} is {who}, not by {cfg.algo.name}, which would ignore it")
+
+
 def set_key(cfg: RunConfig, key: str, value: Any) -> None:
     """Set dotted ``key`` (a typed value, not text) on ``cfg``; an unknown key is a ConfigError."""
     *sections, leaf = key.split(".")
@@ -368,8 +403,10 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
     cfg = RunConfig(benchmark=benchmark, seed=seed, preset=preset)
     cfg.algo.name = algo
     _apply_paper_weights(cfg)
+    keys = algo_keys_of(algo)
     for key, value in {**METHOD_DEFAULTS.get(algo, {}), **PRESETS[preset]}.items():
-        set_key(cfg, key, value)
+        if not key.startswith("algo.") or keys is None or key.removeprefix("algo.") in keys:
+            set_key(cfg, key, value)  # a preset is shared by the methods: each takes its own keys
     return cfg
 
 
@@ -447,6 +484,7 @@ def apply_overrides(cfg: RunConfig, overrides: typing.Iterable[str]) -> RunConfi
         names = _sections_of(target) if dataclasses.is_dataclass(target) else {}
         if leaf not in names or dataclasses.is_dataclass(getattr(target, leaf)):
             raise _unknown_key(key, cfg)
+        _check_read_by_method(cfg, key)
         cls = type(target)
         if cls not in hints_cache:
             hints_cache[cls] = typing.get_type_hints(cls)
@@ -556,12 +594,12 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
     _check_declared("algo", cfg.algo)  # every group's, whether or not this method reads it
     from spread.algos.base import method_settings
 
-    if (
-        cfg.algo.distill_on == "replay"
-        and cfg.algo.n_memories == 0
-        and algo_settings.DistillationSettings in method_settings(cfg.algo.name)
-    ):
-        raise ConfigError("algo.distill_on=replay needs a replay memory; algo.n_memories is 0")
+    for group in method_settings(cfg.algo.name):  # the checks a method's settings declare
+        if hasattr(group, "check"):
+            try:
+                group.check(cfg.algo)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
     for name, section in _sections(cfg).items():
         if name != "algo" and dataclasses.is_dataclass(section):
             _check_declared(name, section)
@@ -575,12 +613,8 @@ def validate(cfg: RunConfig, feature_dim: int | None = None, n_benchmark_tasks: 
             f"train.lr_min={cfg.train.lr_min} is above train.lr={cfg.train.lr}; the cosine schedule "
             "anneals from lr down to lr_min, so lr_min must not exceed lr"
         )
-    if int(cfg.algo.top_fraction * cfg.algo.policy_samples) < 1:
-        raise ConfigError(
-            f"algo.top_fraction={cfg.algo.top_fraction} x algo.policy_samples={cfg.algo.policy_samples} "
-            "keeps no sample; raise either so that floor(top_fraction * policy_samples) >= 1"
-        )
-    if feature_dim is not None and cfg.algo.rank > feature_dim:
+    reads_rank = "rank" in (algo_keys_of(cfg.algo.name) or {"rank"})
+    if feature_dim is not None and reads_rank and cfg.algo.rank > feature_dim:
         raise ConfigError(
             f"algo.rank={cfg.algo.rank} is above the policy's feature size {feature_dim}; "
             f"valid range [0, {feature_dim}] (0 = full rank)"
