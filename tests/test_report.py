@@ -677,3 +677,11 @@ def test_report_writes_the_paired_table_figure_and_summary(tmp_path: Path) -> No
     assert (
         paired["auc"]["n"] == 6 and len(paired["auc"]["ci95"]) == 2 and 0 < paired["auc"]["p_sign_flip"] <= 1
     )
+
+
+def test_an_unwritable_report_out_is_one_line_naming_it(runs_root: Path, capsys) -> None:
+    from spread.cli import main
+
+    assert main(["report", str(runs_root), "--out", "/sys/spread-report", "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("spread report: error: cannot write /sys/spread-report:") and "\n" not in err

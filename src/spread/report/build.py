@@ -8,6 +8,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from spread.files import make_dir
 from spread.integrity import signed
 from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, group_runs
 from spread.report.evaluations import evaluations_section
@@ -58,7 +59,7 @@ def build_report(
     :func:`spread.report.aggregate.group_runs`); None uses the trainer's presets.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_dir(out_dir)  # an unwritable --out is one line naming it
     loaded: LoadedRuns = load_runs(list(run_paths), strict=strict)
     for error in loaded.skipped:
         warnings.warn(f"skipping invalid results file: {error}", stacklevel=2)
