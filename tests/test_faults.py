@@ -527,3 +527,16 @@ def test_the_same_command_restores_a_finished_runs_damaged_results(finished_run,
     results = run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
     assert results["status"] == "complete"
     assert (out / "results.json").read_text() == before  # as the checkpoint holds it, resumed not bumped
+
+
+def test_the_same_command_repairs_a_complete_runs_damaged_policies(finished_run, demo_dir, tmp_path):
+    """The last stage's policy and RUN/policy come back from the checkpoint, truncated or bit-flipped."""
+    out = copy_run(finished_run, tmp_path)
+    last, final = out / "policies" / "stage_1" / "model.safetensors", out / "policy" / "model.safetensors"
+    before = last.read_bytes(), final.read_bytes()
+    truncate(last)
+    flipped = bytearray(final.read_bytes())
+    flipped[-5] ^= 1  # a weight, not the header: safetensors would read it as another number
+    final.write_bytes(bytes(flipped))
+    run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    assert (last.read_bytes(), final.read_bytes()) == before

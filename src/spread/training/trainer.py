@@ -40,11 +40,17 @@ from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.files import sha256_file
-from spread.models.pretrained import CONFIG_FILE
+from spread.models.pretrained import PretrainedPolicy, PretrainedPolicyError
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.signals import StopRequest
 from spread.training.audit import GradientAudit
-from spread.training.checkpoint import CheckpointStore, save_policy, stage_policy_dir
+from spread.training.checkpoint import (
+    CheckpointError,
+    CheckpointStore,
+    load_policy_state,
+    save_policy,
+    stage_policy_dir,
+)
 from spread.training.config import ConfigError, RunConfig, from_dict, make_preset, resolve_config, validate
 from spread.training.first_stage import (
     SHARED_RESULT_KEYS,
@@ -128,6 +134,12 @@ def task_embeddings(cfg: RunConfig, bench, task_indices, encoder=None) -> torch.
     # a task's embedding does not depend on how long the stream is
     suite = encoder.encode([bench.task(k).language for k in range(bench.n_tasks)])
     return standardize_over_suite(suite)[task_indices]
+
+
+def _same_weights(state: dict, expected: dict) -> bool:
+    return state.keys() == expected.keys() and all(
+        torch.equal(state[k].cpu(), v) for k, v in expected.items()
+    )
 
 
 def train_command(cfg: RunConfig, out: Path) -> str:
@@ -605,8 +617,7 @@ class Trainer:
         state = self._restore()
         if self.results["status"] == "complete":
             self.write_results()  # a damaged or deleted results.json comes back from the checkpoint
-            if not (self.out / FINAL_POLICY_DIR / CONFIG_FILE).is_file():
-                self._save_final_policy()  # and so does the final policy's folder
+            self._repair_saved_policies()  # and so do the policy files it holds
             return self.results
         if state is not None:
             self.results["timings"]["resumed"] = self.results["timings"].get("resumed", 0) + 1
@@ -792,6 +803,30 @@ class Trainer:
             for name, value in representation_drift(self.probe_latents, latents).items():
                 self.results["drift"].setdefault(name, []).append(value)
         self.probe_latents = latents
+
+    def _repair_saved_policies(self) -> None:
+        """A complete run's saved policies against its checkpoint, which holds the last stage's:
+        that stage's policy and RUN/policy are rewritten when damaged or missing; a damaged earlier
+        stage is named in a warning (no checkpoint holds it any more)."""
+        expected = {k: v.detach().cpu() for k, v in self.policy.state_dict().items()}
+        last = len(self.stages) - 1
+        for stage in range(last + 1):
+            folder = stage_policy_dir(self.out, stage)
+            try:
+                state = load_policy_state(folder)
+            except CheckpointError as exc:
+                if stage < last:
+                    warnings.warn(f"{exc}; no checkpoint holds stage {stage}'s policy any more", stacklevel=2)
+                    continue
+                state = {}
+            if stage == last and not _same_weights(state, expected):
+                save_policy(folder, self.policy)
+        try:
+            final = PretrainedPolicy.from_pretrained(self.out / FINAL_POLICY_DIR).policy.state_dict()
+        except PretrainedPolicyError:
+            final = {}
+        if not _same_weights(final, expected):
+            self._save_final_policy()
 
     def _save_final_policy(self) -> None:
         """RUN/policy/: the final policy as a folder that stands alone (spread.models.pretrained)."""
