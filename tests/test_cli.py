@@ -33,13 +33,12 @@ def test_every_command_module_has_the_dispatch_interface():
         assert callable(module.add_arguments) and callable(module.run), module_name
 
 
-def test_the_old_command_names_still_run_and_say_the_new_one(capsys):
-    from spread.cli import ALIASES
-
-    assert set(ALIASES.values()) <= set(COMMANDS)
-    assert main(["smoke"]) == 0
-    captured = capsys.readouterr()
-    assert "now `spread selftest`" in captured.err and "10 env steps OK" in captured.out
+def test_the_pre_release_command_names_are_gone(capsys):
+    """demo, demos and smoke were renamed before any release: no alias is kept for them."""
+    for old in ("demo", "demos", "smoke"):
+        with pytest.raises(SystemExit) as done:
+            main([old])
+        assert done.value.code == 2 and f"unknown command {old!r}" in capsys.readouterr().err
 
 
 def test_selftest_renders_and_steps_the_default_benchmark(capsys):

@@ -13,7 +13,7 @@ The contract, for every case:
 * exit status 0, or 2 with exactly one error line on stderr, ``spread[ <cmd>]: error: <message>``.
 
 Lines that are not errors may come before that line: the project's one-line warnings
-(``warning: ...``), the note an old command name prints, and argparse's usage. A usage error
+(``warning: ...``) and argparse's usage. A usage error
 (argparse: unknown option, bad choice, missing required option) prints its usage, which wraps over
 several lines for a command with many options, then one ``spread <cmd>: error: ...`` line, and exits 2
 (``SystemExit(2)``, which ``main`` lets through): that is accepted as the one-line contract, since the
@@ -53,7 +53,6 @@ N_SLOW_CASES = 3000
 GOLDEN = Path(__file__).parent / "golden"
 
 ERROR_LINE = re.compile(r"^spread( [a-z]+)?: error: \S")
-ALIAS_NOTE = re.compile(r"^spread [a-z]+: now `spread [a-z]+`")
 
 
 class WorkStarted(AssertionError):
@@ -625,7 +624,7 @@ def contract_problems(argv: list[str], status: typing.Any, out: str, err: str) -
             before = lines[:-1]
             if before and before[0].startswith("usage: "):  # argparse's: the usage, wrapped
                 before = [line for line in before[1:] if not line.startswith(" ")]
-            others = [line for line in before if not (line.startswith("warning: ") or ALIAS_NOTE.match(line))]
+            others = [line for line in before if not line.startswith("warning: ")]
             if others:
                 problems.append(f"lines besides the error: {others[:3]}")
     if status == 0 and argv[:1] == ["train"] and "--print-config" in argv and out.strip():

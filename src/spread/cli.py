@@ -31,8 +31,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("spread.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in sequence"),
     "selftest": ("spread.selftest", "a few-second check that the installation works"),
 }
-# the names of release 0.1, kept for one release: `demo` and `demos` read alike, `smoke` is also a preset
-ALIASES: dict[str, str] = {"demo": "quickstart", "demos": "record", "smoke": "selftest"}
 
 
 DEBUG_HELP = "show tracebacks instead of one-line errors (or SPREAD_DEBUG=1)"
@@ -84,7 +82,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_module, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
-    parser.epilog = "old names, still accepted: " + ", ".join(f"{a} = {n}" for a, n in ALIASES.items())
     return parser
 
 
@@ -104,10 +101,6 @@ def main(argv: list[str] | None = None) -> int:
         print(__version__)
         return 0
     name, rest = argv[0], argv[1:]
-    if name in ALIASES:
-        note = f"now `spread {ALIASES[name]}`; the old name goes in the next release"
-        print(f"spread {name}: {note}", file=sys.stderr)
-        name = ALIASES[name]
     if name not in COMMANDS:
         parser.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
     module_name, help_text = COMMANDS[name]
