@@ -136,14 +136,14 @@ def test_a_run_started_before_a_config_key_was_added_resumes(tmp_path, demo_dir)
     out = tmp_path / "run"
     done = smoke("er", out, demo_dir)
     saved = json.loads((out / "config.json").read_text())
-    del saved["device"]["sync_every"], saved["algo"]["distill_on"]  # as written before those keys
+    del saved["device"]["sync_every"], saved["algo"]["memory_selection"]  # as written before those keys
     (out / "config.json").write_text(json.dumps(saved))
     again = smoke("er", out, demo_dir)  # resumes (here: finds it complete) instead of refusing
     assert again["success_matrix"] == done["success_matrix"]
     assert json.loads((out / "config.json").read_text())["device"]["sync_every"] == 0  # made complete
-    saved["algo"]["distill_on"] = "replay"  # a value that is not the default is another run
+    saved["algo"]["memory_selection"] = "uniform"  # a value that is not the default is another run
     (out / "config.json").write_text(json.dumps(saved))
-    with pytest.raises(RunFolderError, match=r"algo.distill_on: 'replay' -> 'batch'"):
+    with pytest.raises(RunFolderError, match=r"algo.memory_selection: 'uniform' -> 'first'"):
         smoke("er", out, demo_dir)
     saved["algo"]["retired_key"] = 1  # a key this code does not have: another run, said so
     (out / "config.json").write_text(json.dumps(saved))
