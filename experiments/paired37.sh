@@ -19,9 +19,10 @@
 # and the archived first stages are loaded instead of trained again.
 #
 # Frozen copy: the first-stage key digests the training code, so every run of the experiment must
-# run the same source. From the repository root:
+# run the same source, this script and its archive tool included. From the repository root:
 #   git worktree add ../frozen37 <the commit named in docs/findings.md's pre-registration>
-#   PYTHONPATH=../frozen37/src experiments/paired37.sh
+#   PATH=$PWD/.venv/bin:$PATH PYTHONPATH=../frozen37/src \
+#     bash ../frozen37/experiments/paired37.sh runs/paired37 docs/results/paired37
 set -euo pipefail
 
 OUT="${1:-runs/paired37}"
