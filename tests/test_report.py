@@ -685,3 +685,19 @@ def test_an_unwritable_report_out_is_one_line_naming_it(runs_root: Path, capsys)
     assert main(["report", str(runs_root), "--out", "/sys/spread-report", "--no-figures"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("spread report: error: cannot write /sys/spread-report:") and "\n" not in err
+
+
+def test_figures_number_tasks_from_zero_and_label_curves_by_instruction(runs_root: Path, monkeypatch) -> None:
+    """Tasks and steps are numbered as results.json, spread eval and TensorBoard number them."""
+    from spread.report import figures
+
+    saved = []
+    monkeypatch.setattr(figures, "_save", lambda fig, out_dir, name: saved.append((name, fig)) or [])
+    (group, *_) = group_runs(load_runs([runs_root]).runs, default_config)
+    variants = [v for v in group.main_variants() if v.benchmark == "tabletop_object"]
+    figures.success_matrix_figure(group, "tabletop_object", variants, Path("unused"))
+    figures.curves_figure(group, "tabletop_object", variants, Path("unused"))
+    (_, matrix), (name, curves) = saved
+    assert [t.get_text() for t in matrix.axes[0].get_xticklabels()][:2] == ["0", "1"]
+    legend = [t.get_text() for t in curves.axes[len(variants) - 1].get_legend().get_texts()]
+    assert name == "curves_tabletop_object" and legend[:2] == ["0: do task 0", "1: do task 1"]

@@ -42,6 +42,8 @@ MODALITY_NAMES = {
     "gripper": "Gripper states",
 }
 DPI = 110
+# tasks and steps are numbered from 0 everywhere: results.json, spread eval, TensorBoard, figures
+STEP_AXIS = "incremental step τ (task position in the stream, from 0)"
 
 
 def _save(fig, out_dir: Path, name: str) -> list[Path]:
@@ -76,7 +78,8 @@ def _seeds_text(variant: Variant, label: str | None = None) -> str:
 
 
 def _per_step_plot(group, benchmark, variants, series_fn, title, ylabel, name, out_dir, zero_line=False):
-    """One line per method: x = incremental step (1-based), y = percent, band = ± s.e. over seeds."""
+    """One line per method: x = incremental step τ (0-based, as results.json, `spread eval` and
+    TensorBoard number them), y = percent, band = ± s.e. over seeds."""
     series = []
     for variant in variants:
         per_seed = [s for s in (series_fn(run) for run in variant.runs) if s is not None]
@@ -87,7 +90,7 @@ def _per_step_plot(group, benchmark, variants, series_fn, title, ylabel, name, o
     colors = _colors([v.label for v, _, _ in series])
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for variant, mean, err in series:
-        steps = np.arange(1, len(mean) + 1)
+        steps = np.arange(len(mean))
         valid = np.isfinite(mean)
         color = colors[variant.label]
         ax.plot(steps[valid], 100 * mean[valid], marker="o", color=color, label=_seeds_text(variant))
@@ -96,8 +99,8 @@ def _per_step_plot(group, benchmark, variants, series_fn, title, ylabel, name, o
             steps[band], 100 * (mean - err)[band], 100 * (mean + err)[band], color=color, alpha=0.2
         )
     n_steps = max(len(m) for _, m, _ in series)
-    ax.set_xticks(np.arange(1, n_steps + 1))
-    ax.set_xlabel("incremental step (task learned)")
+    ax.set_xticks(np.arange(n_steps))
+    ax.set_xlabel(STEP_AXIS)
     ax.set_ylabel(ylabel)
     if zero_line:
         ax.axhline(0, color="grey", lw=0.8, ls="--")
@@ -133,6 +136,49 @@ def nbt_per_step_figure(group, benchmark, variants, out_dir):
     )  # fmt: skip
 
 
+def _task_labels(run: RunResult) -> list[str]:
+    """'k: instruction' for each position of the run's stream (the instruction cut to fit a legend)."""
+    by_index = {t.get("index"): t.get("language", "") for t in run.raw.get("tasks", [])}
+    labels = []
+    for position, task in enumerate(run.raw.get("task_order", [])):
+        text = by_index.get(task, "")
+        labels.append(f"{position}: {text[:42] + '…' if len(text) > 43 else text}")
+    return labels
+
+
+def curves_figure(group, benchmark, variants, out_dir):
+    """Each task's success while it is learnt (its curve c[k, k, epoch]), one panel per method,
+    one line per task labelled by its instruction: the first seed's run (curves' epochs differ
+    between runs only where a stage stopped early)."""
+    shown = [v for v in variants if v.runs and v.runs[0].curves]
+    if not shown:
+        return []
+    cols = min(len(shown), 3)
+    rows = -(-len(shown) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 4.2 * rows), squeeze=False, sharey=True)
+    for ax in list(axes.flat)[len(shown) :]:
+        ax.axis("off")
+    for ax, variant in zip(axes.flat, shown):
+        run = variant.runs[0]
+        labels = _task_labels(run)
+        epochs = run.raw.get("curve_epochs") or [list(range(len(c))) for c in run.curves]
+        shade = max(1, len(run.curves) - 1)
+        for position, curve in enumerate(run.curves):
+            if curve:
+                label = labels[position] if position < len(labels) else str(position)
+                x, y = epochs[position][: len(curve)], 100 * np.asarray(curve, dtype=float)
+                ax.plot(x, y, marker=".", lw=1, label=label, color=plt.cm.viridis(position / shade))
+        ax.set_xlabel("epoch of the task's stage (0 = before any update)")
+        ax.set_title(textwrap.fill(f"{variant.label}, seed {run.seed}", 48), fontsize=8)
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success on the task being learnt (%)")
+    axes.flat[len(shown) - 1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    fig.suptitle(f"Per-task learning curves — {benchmark}\n{_subtitle(group)}", fontsize=10)
+    return _save(fig, out_dir, f"curves_{benchmark}")
+
+
 def success_matrix_figure(group, benchmark, variants, out_dir):
     """One heatmap per method: mean over seeds of c[after step τ, task k], annotated in percent."""
     panels = []
@@ -163,11 +209,11 @@ def success_matrix_figure(group, benchmark, variants, out_dir):
                     ax.text(k, tau, f"{value:.0f}", ha="center", va="center", fontsize=7,
                             color="black" if value > 60 else "white")  # fmt: skip
         ticks = np.arange(size)
-        ax.set_xticks(ticks, [str(t + 1) for t in ticks])
-        ax.set_yticks(ticks, [str(t + 1) for t in ticks])
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.set_yticks(ticks, [str(t) for t in ticks])
         ax.set_xlabel("evaluated task k")
         ax.set_ylabel("after learning step τ")
-        ax.set_title(_seeds_text(variant), fontsize=9)
+        ax.set_title(textwrap.fill(_seeds_text(variant), 48), fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.8, label="success rate (%)")
@@ -230,7 +276,7 @@ def drift_bars_figure(group, benchmark, curves, out_dir):
             ax.bar(positions[: len(values)] + (i - (len(entries) - 1) / 2) * width, values, width,
                    yerr=np.nan_to_num(errors), capsize=2, error_kw={"elinewidth": 0.8},
                    color=colors[variant.label], label=_seeds_text(variant))  # fmt: skip
-        ax.set_xticks(positions, [f"{i + 1}→{i + 2}" for i in range(n_steps)], fontsize=8)
+        ax.set_xticks(positions, [f"{i}→{i + 1}" for i in range(n_steps)], fontsize=8)
         ax.set_xlabel("incremental step (after task i → after task i+1)", fontsize=8)
         ax.set_ylabel("mean feature distance", fontsize=8)
         ax.tick_params(axis="y", labelsize=7)
@@ -262,7 +308,7 @@ def drift_radar_figure(group, benchmark, curves, out_dir):
             ax.fill(closed, np.append(values, values[0]), color=colors[variant.label], alpha=0.12)
         n_axes = len(curves[modality][0][1])
         # entry i is the drift from the policy after task i+1 to the one after task i+2
-        steps = [f"{i + 1}→{i + 2}" for i in range(n_axes)]
+        steps = [f"{i}→{i + 1}" for i in range(n_axes)]
         ax.set_xticks(np.linspace(0, 2 * np.pi, n_axes, endpoint=False), steps, fontsize=8)
         ax.set_rlabel_position(90 + 180 / n_axes)  # radial numbers between two spokes, not on one
         ax.tick_params(axis="y", labelsize=7)
@@ -402,7 +448,7 @@ def group_figures(group: ReportGroup, out_dir: Path) -> list[Path]:
     for benchmark in group.benchmarks:
         variants = in_paper_order([v for v in main if v.benchmark == benchmark and v.runs])
         for make in (success_per_step_figure, fwt_per_step_figure, nbt_per_step_figure,
-                     success_matrix_figure, drift_figure):  # fmt: skip
+                     success_matrix_figure, curves_figure, drift_figure):  # fmt: skip
             written += make(group, benchmark, variants, out_dir)
     for (benchmark, algo, family), variants in sorted(group.ablations().items()):
         written += ablation_figure(group, benchmark, algo, family, variants, out_dir)
