@@ -182,3 +182,26 @@ def test_spread_eval_takes_the_policy_folder_copied_anywhere(run_dir, tmp_path, 
     assert main(["eval", str(copy), "--out", str(tmp_path / "c"), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert "names no training run" in err and "\n" not in err
+
+
+def test_a_changed_eval_json_is_named_and_left_out(run_dir, tmp_path, capsys):
+    """eval.json carries the digest of its content: a resume into it and the report refuse a changed one."""
+    from spread.cli import main
+    from spread.integrity import digest_matches
+    from spread.report.evaluations import run_evaluations
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    args = ["--episodes", "1", "--workers", "0", "--no-progress", "--tasks", "0"]
+    assert main(["eval", str(run), "--out", str(run / "eval" / "one"), *args]) == 0
+    path = run / "eval" / "one" / "eval.json"
+    record = json.loads(path.read_text())
+    assert digest_matches(record) and len(run_evaluations(run)[0]) == 1
+    record["tasks"][0]["successes"] = [True]  # a plausible edit
+    path.write_text(json.dumps(record))
+    found, notes = run_evaluations(run)
+    assert found == [] and "changed after it was written" in notes[0]
+    capsys.readouterr()
+    assert main(["eval", str(run), "--out", str(run / "eval" / "one"), *args]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # after the text encoder's load bar
+    assert last.startswith("spread eval: error: ") and "changed after it was written" in last

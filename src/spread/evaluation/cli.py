@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from spread.integrity import CHANGED, digest_matches, signed
+
 EVAL_SCHEMA_VERSION = 1
 # derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
 OTHER_TASK_STREAM = 3
@@ -482,6 +484,8 @@ def tasks_done_before(path: Path, record: dict, planned: list[tuple]) -> list[di
         return []
     try:
         earlier = json.loads(path.read_text())
+        if digest_matches(earlier) is False:
+            raise ValueError(CHANGED)
         done = earlier["tasks"]
         ours = json.loads(json.dumps({key: record[key] for key in SAME_EVALUATION}))  # tuples as lists
         differs = [key for key in SAME_EVALUATION if earlier.get(key) != ours[key]]
@@ -614,7 +618,7 @@ def run(args: argparse.Namespace) -> int:
             if args.videos:
                 entry["videos"] = _film(runner, bench, task, result, seed, settings, out / "videos", out)
             record["tasks"].append(entry)
-            atomic_write_json(out / "eval.json", record)  # a task at a time: an interrupted run keeps them
+            atomic_write_json(out / "eval.json", signed(record))  # a task at a time: a stopped run keeps them
             written = len(record["tasks"])
             if not args.no_progress:
                 done = f"{sum(result.successes)}/{len(ids)} in {result.wall_s:.0f} s"
@@ -622,7 +626,7 @@ def run(args: argparse.Namespace) -> int:
         record["status"] = "complete"
         record["success_rate"] = float(np.mean([t["success_rate"] for t in record["tasks"]]))
         record["wall_s"] = round(time.perf_counter() - started, 3)  # this run's (tasks_resumed: not in it)
-        atomic_write_json(out / "eval.json", record)
+        atomic_write_json(out / "eval.json", signed(record))
     finally:
         stop.__exit__()
         close_shared_pool()  # the workers, and the in-process env check_fits may have left

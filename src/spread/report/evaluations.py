@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from spread.integrity import CHANGED, digest_matches
 from spread.results import RunResult, matrix_entry_after_stage
 
 
@@ -36,6 +37,8 @@ def run_evaluations(run_dir: Path) -> tuple[list[Evaluation], list[str]]:
     for name, path in sorted(paths.items()):
         try:
             record = json.loads(path.read_text())
+            if digest_matches(record) is False:
+                raise ValueError(CHANGED)
             status, tasks, stage = record["status"], record["tasks"], int(record["stage"])
             if not all(isinstance(t, dict) and {"index", "successes"} <= t.keys() for t in tasks):
                 raise KeyError("tasks[]: index or successes")
