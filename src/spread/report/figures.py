@@ -161,12 +161,14 @@ def curves_figure(group, benchmark, variants, out_dir):
     for ax, variant in zip(axes.flat, shown):
         run = variant.runs[0]
         labels = _task_labels(run)
-        epochs = run.raw.get("curve_epochs") or [list(range(len(c))) for c in run.curves]
+        epochs = run.raw.get("curve_epochs") or []
         shade = max(1, len(run.curves) - 1)
         for position, curve in enumerate(run.curves):
             if curve:
                 label = labels[position] if position < len(labels) else str(position)
-                x, y = epochs[position][: len(curve)], 100 * np.asarray(curve, dtype=float)
+                x = epochs[position] if position < len(epochs) else []
+                x = x if len(x) == len(curve) else list(range(len(curve)))  # results without epochs
+                y = 100 * np.asarray(curve, dtype=float)
                 ax.plot(x, y, marker=".", lw=1, label=label, color=plt.cm.viridis(position / shade))
         ax.set_xlabel("epoch of the task's stage (0 = before any update)")
         ax.set_title(textwrap.fill(f"{variant.label}, seed {run.seed}", 48), fontsize=8)
