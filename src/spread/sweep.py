@@ -223,11 +223,10 @@ def expand_grid(
 def _reads(algo: str):
     """Whether method ``algo`` reads an override's key (every non-``algo`` key; unknown code: all)."""
     try:
-        from spread.training.config import algo_keys_of
+        from spread.training.config import method_reads
     except ImportError:
         return lambda key: True
-    keys = algo_keys_of(algo)
-    return lambda key: keys is None or not key.startswith("algo.") or key.removeprefix("algo.") in keys
+    return lambda key: method_reads(algo, key)
 
 
 def _check_names(benchmarks: list[str], algos: list[str], preset: str) -> None:

@@ -373,12 +373,17 @@ def readers_of(leaf: str) -> list[str]:
     return [name for name in algo_names() if leaf in method_keys(name)]
 
 
+def method_reads(algo: str, key: str) -> bool:
+    """Whether method ``algo`` reads the dotted ``key``: every key outside ``algo``, and of the
+    ``algo`` keys its own (all of them for a method this code does not know)."""
+    keys = algo_keys_of(algo)
+    return keys is None or not key.startswith("algo.") or key.removeprefix("algo.") in keys
+
+
 def _check_read_by_method(cfg: RunConfig, key: str) -> None:
     """An ``algo`` key the run's method does not read is refused: it would be silently ignored."""
-    leaf = key.removeprefix("algo.")
-    keys = algo_keys_of(cfg.algo.name)
-    if key.startswith("algo.") and keys is not None and leaf not in keys:
-        readers = readers_of(leaf)
+    if not method_reads(cfg.algo.name, key):
+        readers = readers_of(key.removeprefix("algo."))
         who = f"read by {', '.join(readers)}" if readers else "read by no method"
         raise ConfigError(f"{key} is {who}, not by {cfg.algo.name}, which would ignore it")
 
@@ -403,9 +408,8 @@ def make_preset(preset: str, benchmark: str, algo: str, seed: int = 0) -> RunCon
     cfg = RunConfig(benchmark=benchmark, seed=seed, preset=preset)
     cfg.algo.name = algo
     _apply_paper_weights(cfg)
-    keys = algo_keys_of(algo)
     for key, value in {**METHOD_DEFAULTS.get(algo, {}), **PRESETS[preset]}.items():
-        if not key.startswith("algo.") or keys is None or key.removeprefix("algo.") in keys:
+        if method_reads(algo, key):
             set_key(cfg, key, value)  # a preset is shared by the methods: each takes its own keys
     return cfg
 
