@@ -38,7 +38,9 @@ done
 # held-out states first for every run (what the success matrix cannot show), then the official ones;
 # an evaluation cut off by the end of a session resumes at its next task when this runs again
 for mode in heldout official; do
-  for run in "$OUT/$BENCH"/*/*/seed0; do
+  # <method>/seed0, or <method>/<variant>/seed0 for a run with a variant
+  for run in "$OUT/$BENCH"/*/seed0 "$OUT/$BENCH"/*/*/seed0; do
+    [ -d "$run" ] || continue   # a glob that matched nothing
     rel="${run#"$OUT"/}"
     dest="$ARCHIVE/$rel/eval_$mode.json"
     [ -f "$dest" ] && continue

@@ -90,9 +90,11 @@ from spread.algos import build_method
 from spread.benchmarks import get_benchmark
 from spread.evaluation import PolicyRunner
 from spread.evaluation.policy_runner import evaluate_seeded
+from spread.models.text import task_embeddings
 from spread.training.checkpoint import CheckpointStore, load_policy, saved_policy_stages, stage_policy_dir
+from spread.training.config import load_run_config
 from spread.training.seeding import eval_init_ids, matrix_eval_seed, selection_eval_seed
-from spread.training.trainer import Trainer, load_run_config, task_embeddings
+from spread.training.trainer import Trainer
 
 
 def main() -> None:

@@ -24,10 +24,10 @@ from pathlib import Path
 
 from spread.files import atomic_write_json
 from spread.training.checkpoint import load_policy_state, stage_policy_dir
-from spread.training.config import ConfigError, apply_overrides
+from spread.training.config import ConfigError, apply_overrides, load_run_config
 from spread.training.run_folder import RunFolderError
 from spread.training.seeding import selection_eval_seed
-from spread.training.trainer import Trainer, load_run_config
+from spread.training.trainer import Trainer
 
 
 def main() -> None:

@@ -12,11 +12,11 @@ import torch
 import spread.evaluation
 import spread.evaluation.rollout
 from spread.cli import main
-from spread.evaluation.cli import heldout_init_ids
+from spread.commands.eval import heldout_init_ids
 from spread.training.checkpoint import save_policy, stage_policy_dir
-from spread.training.config import resolve_config
+from spread.training.config import load_run_config, resolve_config
 from spread.training.seeding import matrix_eval_seed
-from spread.training.trainer import load_run_config, run_training
+from spread.training.trainer import run_training
 
 torch.set_num_threads(1)
 BENCH = "tabletop_object"

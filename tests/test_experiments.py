@@ -170,8 +170,9 @@ def test_probe_policy_bn_draws_replays_the_selection_under_redrawn_statistics(gr
 
 def test_probe_policy_instruction_sensitivity_matches_the_language_token_computed_directly(grid, tmp_path):
     from spread.benchmarks import get_benchmark
+    from spread.models.text import task_embeddings
     from spread.training.checkpoint import load_policy
-    from spread.training.trainer import load_run_config, task_embeddings
+    from spread.training.config import load_run_config
 
     run_dir, results = copy_run(grid, "spread", tmp_path)
     before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
@@ -193,8 +194,10 @@ def test_probe_policy_instruction_sensitivity_matches_the_language_token_compute
 def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would_give(grid, tmp_path):
     from spread.benchmarks import get_benchmark
     from spread.data.dataset import SequenceDataset
+    from spread.models.text import task_embeddings
     from spread.training.checkpoint import load_policy
-    from spread.training.trainer import ensure_demos, load_run_config, task_embeddings
+    from spread.training.config import load_run_config
+    from spread.training.trainer import ensure_demos
 
     run_dir, results = copy_run(grid, "er", tmp_path)
     config = json.loads((run_dir / "config.json").read_text())

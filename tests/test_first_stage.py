@@ -180,11 +180,13 @@ def test_the_key_ignores_report_code_comments_and_docstrings_and_nothing_else(tm
     assert len({before, one, tree_source_digest(package)}) == 3  # a changed constant retires them
 
 
-def test_training_never_imports_the_report_code():
-    """What the key leaves out (NOT_TRAINING_CODE) must be code a training run cannot execute."""
-    modules = "spread.training.cli, spread.training.trainer, spread.sweep, spread.algos, spread.evaluation"
+def test_training_never_imports_the_report_or_the_commands():
+    """What the key leaves out (NOT_TRAINING_CODE) must be code a training run cannot execute: the
+    engine imports neither the report nor a command (a command only parses what it passes on)."""
+    modules = "spread.training.trainer, spread.sweep, spread.algos, spread.evaluation, spread.models"
     imports = f"import {modules}"
-    check = f"{imports}; import sys; print(sorted(m for m in sys.modules if m.startswith('spread.report')))"
+    left_out = "('spread.report', 'spread.commands')"
+    check = f"{imports}; import sys; print(sorted(m for m in sys.modules if m.startswith({left_out})))"
     out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

@@ -662,8 +662,8 @@ def _guard_work(monkeypatch) -> None:
     """Fail a case that starts the work it should refuse, instead of training or recording for real."""
     import numpy as np
 
+    import spread.commands.eval as eval_cli
     import spread.data.demos as demos
-    import spread.evaluation.cli as eval_cli
     import spread.sweep as sweep
     from spread.training.trainer import Trainer
 

@@ -14,9 +14,10 @@ from safetensors.torch import save_file
 
 from spread.benchmarks import get_benchmark
 from spread.models import PolicyConfig, PretrainedPolicy, PretrainedPolicyError, ResNetTPolicy
+from spread.models.text import task_embeddings
 from spread.training import resolve_config, run_training
 from spread.training.checkpoint import load_policy, stage_policy_dir
-from spread.training.trainer import load_run_config, task_embeddings
+from spread.training.config import load_run_config
 
 torch.set_num_threads(1)
 BENCH = "tabletop_object"

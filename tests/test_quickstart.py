@@ -10,7 +10,7 @@ import pytest
 
 from spread.benchmarks import demo_cache_name
 from spread.cli import main
-from spread.quickstart import DEMO_ALGOS, DEMO_BENCHMARK
+from spread.commands.quickstart import DEMO_ALGOS, DEMO_BENCHMARK
 from spread.report.aggregate import method_name
 
 pytestmark = pytest.mark.timeout(600)
@@ -59,7 +59,7 @@ def test_demo_refuses_a_benchmark_without_scripted_demos(tmp_path: Path, capsys)
 
 
 def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
-    import spread.quickstart as demo
+    import spread.commands.quickstart as demo
 
     assert 0.0 <= demo.busy_cores(0.05) <= (os.cpu_count() or 1) + 1e-9
     monkeypatch.setattr(demo.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
@@ -74,7 +74,7 @@ def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
 def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     tmp_path: Path, capsys, monkeypatch
 ) -> None:
-    import spread.quickstart as demo
+    import spread.commands.quickstart as demo
     from spread.sweep import RunSpec
 
     specs = [

@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import zlib
 from pathlib import Path
 
@@ -344,6 +345,14 @@ def test_per_step_quantities_match_float64_reference() -> None:
         (lambda r: r.update(seed="0"), "seed"),
         (lambda r: r["drift"].__setitem__("language", ["x"]), "drift.language[0]"),
         (lambda r: r["curves"][0].__setitem__(0, -0.1), "curves[0][0]"),
+        # keys the figures read (each a traceback in the 3,000-case fuzz before they were checked)
+        (lambda r: r["tasks"][1].__setitem__("index", {"a": 1}), "tasks[1].index"),
+        (lambda r: r["tasks"].__setitem__(0, "pick"), "tasks[0]"),
+        (lambda r: r["tasks"][0].__setitem__("language", 7), "tasks[0].language"),
+        (lambda r: r.update(curve_epochs=[[0, [1, 2]]]), "curve_epochs[0]"),
+        (lambda r: r.update(curve_epochs={"0": [0]}), "curve_epochs"),
+        (lambda r: r.update(first_stage={"key": ["x"]}), "first_stage"),
+        (lambda r: r.update(audit={"0": "entries"}), "audit.0"),
     ],
 )
 def test_schema_errors_name_file_and_key(tmp_path: Path, mutate, key: str) -> None:
@@ -577,8 +586,38 @@ def _evaluation(stage: int, init_states: str, successes: dict, status="complete"
     """An eval.json as `spread eval` writes it, with only the fields the report reads besides."""
     tasks = [{"index": k, "language": f"do task {k}", "successes": s} for k, s in successes.items()]
     rate = float(np.mean([np.mean(s) for s in successes.values()]))
-    record = {"status": status, "stage": stage, "init_states": init_states, "tasks": tasks}
+    record = {"schema_version": 1, "status": status, "benchmark": "tabletop_object", "stage": stage}
+    record.update(init_states=init_states, tasks=tasks)
     return json.dumps({**record, "success_rate": rate})
+
+
+@pytest.mark.parametrize(
+    ("mutate", "problem"),
+    [
+        (lambda r: r.update(stage="3"), "stage: expected a stage index"),
+        (lambda r: r.update(schema_version=2), "schema_version"),
+        (lambda r: r["tasks"][0].update(successes=[1, 0]), "tasks[0].successes: expected a list of booleans"),
+        (lambda r: r["tasks"][0].pop("index"), "tasks[0]: expected an object with a task index"),
+        (lambda r: r["tasks"][1].update(language={"en": "x"}), "tasks[1].language"),
+        (lambda r: r.update(success_rate=None), "a complete evaluation must have one"),
+        (lambda r: r.update(tasks={"0": []}), "tasks: expected a list"),
+    ],
+)
+def test_an_off_schema_eval_json_is_named_with_its_key_and_left_out(tmp_path: Path, mutate, problem) -> None:
+    """eval.json's one schema (spread.evaluation.records): the report's note names the file and the
+    key; the writer refuses to write such a record at all."""
+    from spread.evaluation.records import EvalFileError, write_eval
+
+    run = write_run(tmp_path / "runs", synthetic_results("spread", 0))
+    record = json.loads(_evaluation(K - 1, "heldout", {0: [True, False], 1: [False, False]}))
+    mutate(record)
+    (run / "eval_heldout.json").write_text(json.dumps(record))
+    report = build_report([tmp_path / "runs"], tmp_path / "report", figures=False)
+    note = next(n for n in report.notes if "eval_heldout.json" in n)
+    assert "is not a readable eval.json" in note and problem in note and "left out" in note
+    with pytest.raises(EvalFileError, match=re.escape(problem)):
+        write_eval(tmp_path / "eval.json", record)
+    assert not (tmp_path / "eval.json").exists()
 
 
 def test_saved_policy_evaluations_sit_beside_the_success_matrix(tmp_path: Path) -> None:
@@ -608,7 +647,7 @@ def test_saved_policy_evaluations_sit_beside_the_success_matrix(tmp_path: Path) 
     assert summary["evaluations"][0]["tasks"][1] == {"index": 1, "successes": 2, "episodes": 4}
     partial = "eval_partial.json: still running (stage 3, 1 task(s) so far); left out"
     assert any(partial in note for note in report.notes)
-    assert any("eval_cut.json: not a readable eval.json" in note for note in report.notes)
+    assert any("eval_cut.json is not a readable eval.json" in note for note in report.notes)
 
 
 def _paired_root(tmp_path: Path) -> tuple[Path, dict]:

@@ -153,8 +153,8 @@ def test_saved_policy_stages_come_in_training_order(tmp_path):
 
 def test_a_run_archived_with_its_checkpoint_resumes_on_a_fresh_machine(tmp_path):
     """archive_runs --running, the runs folder lost, --restore, the same command: the same results."""
-    from spread.evaluation.cli import locate_policy
-    from spread.training.trainer import load_run_config
+    from spread.commands.eval import locate_policy
+    from spread.training.config import load_run_config
     from test_experiments import load_script
 
     archive_runs = load_script("archive_runs")

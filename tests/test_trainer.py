@@ -106,8 +106,7 @@ def test_pretrain_then_sequential_and_heldout_selection(tmp_path, demo_dir):
 
 def test_suite_text_norm_standardizes_over_every_task_of_the_suite(tmp_path, demo_dir):
     from spread.benchmarks import get_benchmark
-    from spread.models.text import get_text_encoder, standardize_over_suite
-    from spread.training.trainer import task_embeddings
+    from spread.models.text import get_text_encoder, standardize_over_suite, task_embeddings
 
     bench = get_benchmark(BENCH)
     cfg = resolve_config(BENCH, "er", 0, "smoke", ["policy.text_norm=suite"])

@@ -1,8 +1,9 @@
 """The `spread` command line: one sub-command per user task.
 
-Each sub-command lives in the module that owns it and exposes ``add_arguments(parser)`` and
-``run(args) -> int``; this file only dispatches, and imports a module only when its command runs
-(so `spread --help` stays fast and an optional extra is needed only by the command that uses it).
+Each sub-command is a module of ``spread.commands`` (a thin application over the engine packages,
+which import no command) exposing ``add_arguments(parser)`` and ``run(args) -> int``; this file only
+dispatches, and imports a module only when its command runs (so `spread --help` stays fast and an
+optional extra is needed only by the command that uses it).
 
 The project's own errors (every exception class defined in a ``spread`` module: ConfigError,
 CheckpointError, DemoFileError, RunLockError, ...) reach the user as one line,
@@ -23,13 +24,13 @@ import warnings
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "quickstart": ("spread.quickstart", "demos, a short Sequential/ER/SPREAD comparison, a report"),
-    "train": ("spread.training.cli", "learn a task stream with one method and write OUT/results.json"),
+    "quickstart": ("spread.commands.quickstart", "demos, a short Sequential/ER/SPREAD comparison, a report"),
+    "train": ("spread.commands.train", "learn a task stream with one method and write OUT/results.json"),
     "record": ("spread.data.demos", "record scripted demonstrations into LIBERO-format HDF5 files"),
-    "report": ("spread.report.cli", "tables and figures like the paper's from run folders"),
-    "eval": ("spread.evaluation.cli", "evaluate a saved policy on any benchmark and write OUT/eval.json"),
-    "sweep": ("spread.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in sequence"),
-    "selftest": ("spread.selftest", "a few-second check that the installation works"),
+    "report": ("spread.commands.report", "tables and figures like the paper's from run folders"),
+    "eval": ("spread.commands.eval", "evaluate a saved policy on any benchmark and write OUT/eval.json"),
+    "sweep": ("spread.commands.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in turn"),
+    "selftest": ("spread.commands.selftest", "a few-second check that the installation works"),
 }
 
 

@@ -66,6 +66,9 @@ class RunResult:
     curves: list[list[float]]
     metrics: dict[str, Any]
     drift: dict[str, list[float]] = field(default_factory=dict)
+    curve_epochs: list[list[int]] = field(default_factory=list)  # the epoch of each curve point
+    first_stage: dict[str, str] = field(default_factory=dict)  # the shared snapshot: key, trained_on_cpu
+    audit: dict[str, list[dict[str, Any]]] = field(default_factory=dict)  # gradient audit, by stage
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -161,6 +164,15 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     if len(tasks) != n_tasks:
         raise ResultsError(path, "tasks", f"{len(tasks)} entries for a stream of {n_tasks} tasks")
 
+    for k, task in enumerate(tasks):
+        if not isinstance(task, dict):
+            raise ResultsError(path, f"tasks[{k}]", f"expected an object, got {task!r}")
+        if "index" in task and not _is_index(task["index"]):
+            raise ResultsError(path, f"tasks[{k}].index", f"expected a task index, got {task['index']!r}")
+        for text in ("name", "language"):
+            if text in task and not isinstance(task[text], str):
+                raise ResultsError(path, f"tasks[{k}].{text}", f"expected a string, got {task[text]!r}")
+
     matrix = _require(data, "success_matrix", path, list)
     if len(matrix) > n_tasks:
         raise ResultsError(path, "success_matrix", f"{len(matrix)} rows for a stream of {n_tasks} tasks")
@@ -190,6 +202,24 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
             raise ResultsError(path, f"curves[{k}]", "expected a list of success rates")
         for e, value in enumerate(curve):
             _check_rate(value, path, f"curves[{k}][{e}]")
+
+    curve_epochs = data.get("curve_epochs") or []
+    if not isinstance(curve_epochs, list) or len(curve_epochs) > n_tasks:
+        raise ResultsError(path, "curve_epochs", f"expected a list of at most {n_tasks} lists of epochs")
+    for k, epochs in enumerate(curve_epochs):
+        if not isinstance(epochs, list) or not all(_is_index(e) for e in epochs):
+            raise ResultsError(path, f"curve_epochs[{k}]", f"expected a list of epochs, got {epochs!r}")
+    first_stage = data.get("first_stage") or {}
+    if not isinstance(first_stage, dict) or not all(isinstance(v, str) for v in first_stage.values()):
+        raise ResultsError(path, "first_stage", f"expected an object of strings, got {first_stage!r}")
+    audit = data.get("audit") or {}
+    if not isinstance(audit, dict):
+        raise ResultsError(path, "audit", "expected an object mapping stage -> list of audit entries")
+    for stage, entries in audit.items():
+        if not isinstance(entries, list) or not all(
+            isinstance(e, dict) and isinstance(e.get("terms", {}), dict) for e in entries
+        ):
+            raise ResultsError(path, f"audit.{stage}", "expected a list of audit entries")
 
     metrics = data.get("metrics") or {}
     if status == "complete":
@@ -230,6 +260,9 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
         curves=curves,
         metrics=metrics,
         drift=drift,
+        curve_epochs=curve_epochs,
+        first_stage=first_stage,
+        audit=audit,
         raw=data,
     )
 

@@ -221,3 +221,20 @@ def get_text_encoder(
     if name in HFEncoder.MODELS:
         return HFEncoder(name, cache_dir, None if hf_cache_dir is None else str(hf_cache_dir))
     raise ValueError(f"unknown text encoder {name!r}; choose one of {TEXT_ENCODERS}")
+
+
+def task_embeddings(cfg, bench, task_indices, encoder=None) -> torch.Tensor:
+    """The policy's ``task_emb`` (n, E) for each of ``task_indices`` of ``bench``, as a run's config
+    asks (``cfg.policy.text_encoder``, ``cfg.policy.text_norm``).
+
+    ``encoder``: one of ``cfg.policy.text_encoder`` to reuse (its memory returns the vectors it
+    computed before, bit for bit); by default a fresh one.
+    """
+    encoder = encoder or get_text_encoder(cfg.policy.text_encoder)
+    task_indices = [int(k) for k in task_indices]
+    if cfg.policy.text_norm == "none":
+        return encoder.encode([bench.task(k).language for k in task_indices])
+    # over every instruction of the suite (LIBERO embeds them all before the first task, too), so
+    # a task's embedding does not depend on how long the stream is
+    suite = encoder.encode([bench.task(k).language for k in range(bench.n_tasks)])
+    return standardize_over_suite(suite)[task_indices]

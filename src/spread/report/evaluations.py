@@ -10,45 +10,40 @@ left out with a note.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from spread.integrity import CHANGED, digest_matches
+from spread.evaluation.records import EVAL_FILE, EvalFileError, EvalRecord, read_eval
 from spread.results import RunResult, matrix_entry_after_stage
 
 
 @dataclass
 class Evaluation:
     name: str  # heldout, official, ...: the eval folder's name or the archived file's suffix
-    path: Path
-    record: dict
+    record: EvalRecord
 
     @property
     def stage(self) -> int:
-        return int(self.record["stage"])
+        return self.record.stage
 
 
 def run_evaluations(run_dir: Path) -> tuple[list[Evaluation], list[str]]:
     """A run's complete evaluations, and a note for each one left out."""
-    paths = {p.parent.name: p for p in sorted(run_dir.glob("eval/*/eval.json"))}
+    paths = {p.parent.name: p for p in sorted(run_dir.glob(f"eval/*/{EVAL_FILE}"))}
     paths.update({p.stem.removeprefix("eval_"): p for p in sorted(run_dir.glob("eval_*.json"))})
     found, notes = [], []
     for name, path in sorted(paths.items()):
         try:
-            record = json.loads(path.read_text())
-            if digest_matches(record) is False:
-                raise ValueError(CHANGED)
-            status, tasks, stage = record["status"], record["tasks"], int(record["stage"])
-            if not all(isinstance(t, dict) and {"index", "successes"} <= t.keys() for t in tasks):
-                raise KeyError("tasks[]: index or successes")
-        except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
-            notes.append(f"{path}: not a readable eval.json ({type(exc).__name__}: {exc}); left out")
+            record = read_eval(path)
+        except EvalFileError as exc:
+            notes.append(f"{exc}; left out")
             continue
-        if status != "complete":
-            notes.append(f"{path}: still running (stage {stage}, {len(tasks)} task(s) so far); left out")
+        if record.status != "complete":
+            notes.append(
+                f"{path}: still running (stage {record.stage}, {len(record.tasks)} task(s) so far); left out"
+            )
             continue
-        found.append(Evaluation(name, path, record))
+        found.append(Evaluation(name, record))
     return found, notes
 
 
@@ -63,7 +58,7 @@ def _matrix_entry(run: RunResult, stage: int, task: int) -> str:
 
 
 def _column(evaluation: Evaluation) -> str:
-    init_states = evaluation.record.get("init_states", "?")
+    init_states = evaluation.record.init_states
     return evaluation.name if evaluation.name == init_states else f"{evaluation.name} ({init_states})"
 
 
@@ -72,8 +67,8 @@ def evaluation_tables(run: RunResult, evaluations: list[Evaluation], title: str)
     lines = []
     for stage in sorted({e.stage for e in evaluations}):
         chosen = [e for e in evaluations if e.stage == stage]
-        tasks = sorted({t["index"] for e in chosen for t in e.record["tasks"]})
-        names = {t["index"]: t.get("language", "") for e in chosen for t in e.record["tasks"]}
+        tasks = sorted({t["index"] for e in chosen for t in e.record.tasks})
+        names = {t["index"]: t.get("language", "") for e in chosen for t in e.record.tasks}
         head = ["task", f"success matrix (stage {stage})"]
         head += [_column(e) for e in chosen]
         lines += ["", f"#### {title}, stage {stage} policy", "", "| " + " | ".join(head) + " |"]
@@ -81,10 +76,10 @@ def evaluation_tables(run: RunResult, evaluations: list[Evaluation], title: str)
         for task in tasks:
             cells = [f"{task}: {names[task]}", _matrix_entry(run, stage, task)]
             for e in chosen:
-                entry = next((t for t in e.record["tasks"] if t["index"] == task), None)
+                entry = next((t for t in e.record.tasks if t["index"] == task), None)
                 cells.append(_rate(entry["successes"]) if entry and entry["successes"] else "–")
             lines.append("| " + " | ".join(cells) + " |")
-        means = ["mean", "", *(f"{e.record.get('success_rate', float('nan')):.2f}" for e in chosen)]
+        means = ["mean", "", *(f"{e.record.success_rate:.2f}" for e in chosen)]
         lines.append("| " + " | ".join(means) + " |")
     return lines
 
@@ -106,12 +101,12 @@ def evaluations_section(runs: list[RunResult], root: Path | None = None) -> tupl
                     "run": str(where),
                     "name": e.name,
                     "stage": e.stage,
-                    "init_states": e.record.get("init_states"),
-                    "success_rate": e.record.get("success_rate"),
+                    "init_states": e.record.init_states,
+                    "success_rate": e.record.success_rate,
                     "tasks": [
                         {"index": t["index"], "successes": sum(map(bool, t["successes"])),
                          "episodes": len(t["successes"])}
-                        for t in e.record["tasks"]
+                        for t in e.record.tasks
                     ],
                 }
             )  # fmt: skip

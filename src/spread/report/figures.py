@@ -138,9 +138,9 @@ def nbt_per_step_figure(group, benchmark, variants, out_dir):
 
 def _task_labels(run: RunResult) -> list[str]:
     """'k: instruction' for each position of the run's stream (the instruction cut to fit a legend)."""
-    by_index = {t.get("index"): t.get("language", "") for t in run.raw.get("tasks", [])}
+    by_index = {t.get("index"): t.get("language", "") for t in run.tasks}
     labels = []
-    for position, task in enumerate(run.raw.get("task_order", [])):
+    for position, task in enumerate(run.task_order):
         text = by_index.get(task, "")
         labels.append(f"{position}: {text[:42] + '…' if len(text) > 43 else text}")
     return labels
@@ -161,7 +161,7 @@ def curves_figure(group, benchmark, variants, out_dir):
     for ax, variant in zip(axes.flat, shown):
         run = variant.runs[0]
         labels = _task_labels(run)
-        epochs = run.raw.get("curve_epochs") or []
+        epochs = run.curve_epochs
         shade = max(1, len(run.curves) - 1)
         for position, curve in enumerate(run.curves):
             if curve:
@@ -370,7 +370,7 @@ AUDIT_PANELS = (
 
 def audit_figure(run: RunResult, out_dir: Path) -> list[Path]:
     """A run's gradient audit: each term's gradient norm (all parameters, trunks) and cosine with BC's."""
-    audit = run.raw.get("audit") or {}
+    audit = run.audit
     terms = sorted({t for entries in audit.values() for e in entries for t in e.get("terms", {})})
     if not terms:
         return []

@@ -40,8 +40,9 @@ def _training_config(run: RunResult) -> dict:
 def _trained_on(run: RunResult) -> str:
     """The CPU kind that trained the run's first stage: the snapshot's when it shared one (a run
     that loaded it may have run elsewhere), else the run's own."""
-    shared = run.raw.get("first_stage") or {}
-    return str(shared.get("trained_on_cpu") or run.raw.get("versions", {}).get("cpu", "not recorded"))
+    versions = run.raw.get("versions")
+    own = versions.get("cpu") if isinstance(versions, dict) else None
+    return str(run.first_stage.get("trained_on_cpu") or own or "not recorded")
 
 
 def _first_stage(run: RunResult) -> tuple:

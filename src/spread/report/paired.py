@@ -125,7 +125,7 @@ def block_of(run: RunResult) -> str:
     """A run's block: the first-stage snapshot it trained or loaded (its cache key), or else its
     benchmark, seed, preset, training config and first-stage results, which runs of one first stage
     share."""
-    key = (run.raw.get("first_stage") or {}).get("key")
+    key = run.first_stage.get("key")
     if key:
         return f"key:{key}"
     identity = [run.benchmark, run.seed, run.preset, _training_config(run), _first_stage(run)]

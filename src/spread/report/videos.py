@@ -21,9 +21,10 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, save_video
     from spread.evaluation.policy_runner import evaluate_seeded
+    from spread.models.text import task_embeddings
     from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
+    from spread.training.config import load_run_config
     from spread.training.seeding import matrix_eval_seed
-    from spread.training.trainer import load_run_config, task_embeddings
 
     notes = []
     for variant in variants:

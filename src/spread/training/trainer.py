@@ -24,7 +24,6 @@ import contextlib
 import copy
 import functools
 import os
-import platform
 import random
 import shlex
 import signal
@@ -51,7 +50,8 @@ from spread.training.checkpoint import (
     save_policy,
     stage_policy_dir,
 )
-from spread.training.config import ConfigError, RunConfig, from_dict, make_preset, resolve_config, validate
+from spread.models.text import task_embeddings
+from spread.training.config import ConfigError, RunConfig, make_preset, resolve_config, validate
 from spread.training.first_stage import (
     SHARED_RESULT_KEYS,
     FirstStageCache,
@@ -62,6 +62,7 @@ from spread.training.guards import FiniteGuard, StopAtStep, TrainingInterrupted
 from spread.training.run_folder import prepare_run_folder
 from spread.training.run_lock import RunLock
 from spread.training.run_logging import RunLogger
+from spread.training.runtime import autocast_context, resolve_device, versions
 from spread.training.schedule import TaskSchedule, is_eval_epoch
 from spread.training.seeding import (
     eval_init_ids,
@@ -77,22 +78,6 @@ FINAL_POLICY_DIR = "policy"  # beside results.json: the final policy, a folder t
 
 
 # ----------------------------------------------------------------------------------- small helpers
-
-
-def resolve_device(cfg: RunConfig) -> torch.device:
-    wanted = cfg.device.device
-    if wanted == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if wanted.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device.device={wanted!r} but CUDA is not available here; use cpu or auto")
-    return torch.device(wanted)
-
-
-def autocast_context(cfg: RunConfig, device: torch.device):
-    use_bf16 = cfg.device.amp == "bf16" or (cfg.device.amp == "auto" and device.type == "cuda")
-    if use_bf16:
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 def make_stages(n_tasks: int, protocol: str, n_pretrain: int, joint_all: bool) -> list[list[int]]:
@@ -118,24 +103,6 @@ def build_policy_config(cfg: RunConfig, joint_dim: int, gripper_dim: int, text_d
     )
 
 
-def task_embeddings(cfg: RunConfig, bench, task_indices, encoder=None) -> torch.Tensor:
-    """The policy's ``task_emb`` (n, E) for each of ``task_indices``, as ``policy.text_norm`` asks.
-
-    ``encoder``: one of ``cfg.policy.text_encoder`` to reuse (its memory returns the vectors it
-    computed before, bit for bit); by default a fresh one.
-    """
-    from spread.models.text import get_text_encoder, standardize_over_suite
-
-    encoder = encoder or get_text_encoder(cfg.policy.text_encoder)
-    task_indices = [int(k) for k in task_indices]
-    if cfg.policy.text_norm == "none":
-        return encoder.encode([bench.task(k).language for k in task_indices])
-    # over every instruction of the suite (LIBERO embeds them all before the first task, too), so
-    # a task's embedding does not depend on how long the stream is
-    suite = encoder.encode([bench.task(k).language for k in range(bench.n_tasks)])
-    return standardize_over_suite(suite)[task_indices]
-
-
 def _same_weights(state: dict, expected: dict) -> bool:
     return state.keys() == expected.keys() and all(
         torch.equal(state[k].cpu(), v) for k, v in expected.items()
@@ -155,23 +122,6 @@ def train_command(cfg: RunConfig, out: Path) -> str:
                 text = str(value).lower() if isinstance(value, bool) else str(value)
                 words.append(f"{section}.{key}={text}")
     return shlex.join(words)
-
-
-def versions() -> dict[str, str]:
-    import spread
-
-    out = {"spread": spread.__version__, "torch": torch.__version__, "numpy": np.__version__}
-    out["python"] = platform.python_version()
-    # the CPU kernels torch dispatches to (AVX2, AVX512, ...): they round differently, so two
-    # machines train the same config to different last digits
-    out["cpu"] = torch.backends.cpu.get_cpu_capability()
-    try:
-        import mujoco
-
-        out["mujoco"] = mujoco.__version__
-    except ImportError:  # pragma: no cover - mujoco is a dependency
-        pass
-    return out
 
 
 def resolve_demo_dir(cfg: RunConfig, out: Path) -> Path:
@@ -877,9 +827,3 @@ def run_training(
     """Train ``algo`` on ``benchmark`` into ``out`` (resuming if it holds this run); return the results."""
     cfg = resolve_config(benchmark, algo, seed, preset, overrides)
     return Trainer(cfg, out, force=force, first_stage_cache=first_stage_cache).run()
-
-
-def load_run_config(out: str | os.PathLike) -> RunConfig:
-    import json
-
-    return from_dict(json.loads((Path(out) / "config.json").read_text()))

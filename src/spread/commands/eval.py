@@ -23,9 +23,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from spread.integrity import CHANGED, digest_matches, signed
+from spread.evaluation.records import (
+    EVAL_FILE,
+    EVAL_SCHEMA_VERSION,
+    EvalFileError,
+    read_eval,
+    same_evaluation,
+    write_eval,
+)
 
-EVAL_SCHEMA_VERSION = 1
 # derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
 OTHER_TASK_STREAM = 3
 
@@ -245,12 +251,12 @@ def task_seed(run_seed: int, stage: int, position: int | None, task: int) -> int
 
 
 def embeddings_for(cfg, bench, tasks: list[int], run_order: list[int] | None) -> dict:
-    """task -> the policy's ``task_emb``, as the run computed it (``trainer.task_embeddings``).
+    """task -> the policy's ``task_emb``, as the run computed it (``models.text.task_embeddings``).
 
     The run's own stream is embedded in one call, as the trainer does, so the vectors are the
     trainer's to the bit (an encoder's batch can round differently from single sentences).
     """
-    from spread.training.trainer import task_embeddings
+    from spread.models.text import task_embeddings
 
     out = {}
     if run_order:
@@ -463,15 +469,6 @@ def matrix_success(plan: Plan, task: int) -> float | None:
     return matrix_entry_after_stage(plan.results, plan.saved.stage, plan.positions[task])
 
 
-# what makes two eval.json files the same evaluation; where it ran (workers, device, versions, the
-# folder's path: a run folder may move) does not
-SAME_EVALUATION = (
-    "schema_version", "benchmark", "policy_sha256", "run_benchmark", "algo", "run_seed", "stage",
-    "init_states", "max_steps", "settle_steps", "image_size", "text_encoder", "text_norm", "policy_config",
-    "run_config",
-)  # fmt: skip
-
-
 def _planned(entry: dict) -> tuple:
     return entry["index"], entry["seed"], list(entry["init_state_ids"])
 
@@ -483,18 +480,13 @@ def tasks_done_before(path: Path, record: dict, planned: list[tuple]) -> list[di
     if not path.exists():
         return []
     try:
-        earlier = json.loads(path.read_text())
-        if digest_matches(earlier) is False:
-            raise ValueError(CHANGED)
-        done = earlier["tasks"]
-        ours = json.loads(json.dumps({key: record[key] for key in SAME_EVALUATION}))  # tuples as lists
-        differs = [key for key in SAME_EVALUATION if earlier.get(key) != ours[key]]
-        if not differs and [_planned(t) for t in done] != planned[: len(done)]:
-            differs = ["tasks, seeds or init states"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise EvalError(
-            f"{path} is not a readable eval.json ({exc}); delete it or give another --out"
-        ) from None
+        earlier = read_eval(path)
+    except EvalFileError as exc:
+        raise EvalError(f"{exc}; delete it or give another --out") from None
+    done = earlier.tasks
+    differs = same_evaluation(earlier, record)
+    if not differs and [_planned(t) for t in done] != planned[: len(done)]:
+        differs = ["tasks, seeds or init states"]
     if differs:
         raise EvalError(
             f"{path} holds another evaluation (it differs in {', '.join(differs)}); "
@@ -509,11 +501,11 @@ def run(args: argparse.Namespace) -> int:
 
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
-    from spread.files import atomic_write_json, check_folder, sha256_file
+    from spread.files import check_folder, sha256_file
     from spread.signals import StopNow
     from spread.training.checkpoint import load_policy
     from spread.training.run_lock import RunLock
-    from spread.training.trainer import resolve_device, versions
+    from spread.training.runtime import resolve_device, versions
 
     started = time.perf_counter()
     plan = plan_evaluation(args)
@@ -540,7 +532,7 @@ def run(args: argparse.Namespace) -> int:
         if not written:
             return "no task had finished, so nothing was kept; the same command starts the evaluation again"
         return (
-            f"the {written} finished task(s) are in {out / 'eval.json'}; the same command resumes "
+            f"the {written} finished task(s) are in {out / EVAL_FILE}; the same command resumes "
             "with the next task"
         )
 
@@ -589,11 +581,11 @@ def run(args: argparse.Namespace) -> int:
         }
         seeds = {k: task_seed(cfg.seed, saved.stage, plan.positions[k], k) for k in plan.tasks}
         planned = [(k, seeds[k], plan.init_ids[k]) for k in plan.tasks]
-        record["tasks"] = tasks_done_before(out / "eval.json", record, planned)
+        record["tasks"] = tasks_done_before(out / EVAL_FILE, record, planned)
         record["tasks_resumed"] = written = len(record["tasks"])  # by an earlier, interrupted run
         if record["tasks"] and not args.no_progress:
             done = f"{len(record['tasks'])} of {len(planned)} task(s) already evaluated"
-            print(f"resuming {out / 'eval.json'}: {done}", file=sys.stderr)
+            print(f"resuming {out / EVAL_FILE}: {done}", file=sys.stderr)
         for task in plan.tasks[len(record["tasks"]) :]:
             ids, position, seed = plan.init_ids[task], plan.positions[task], seeds[task]
             runner = PolicyRunner(policy, embeddings[task], policy.config.seq_len, device, seed=seed)
@@ -618,7 +610,7 @@ def run(args: argparse.Namespace) -> int:
             if args.videos:
                 entry["videos"] = _film(runner, bench, task, result, seed, settings, out / "videos", out)
             record["tasks"].append(entry)
-            atomic_write_json(out / "eval.json", signed(record))  # a task at a time: a stopped run keeps them
+            write_eval(out / EVAL_FILE, record)  # a task at a time: a stopped run keeps them
             written = len(record["tasks"])
             if not args.no_progress:
                 done = f"{sum(result.successes)}/{len(ids)} in {result.wall_s:.0f} s"
@@ -626,13 +618,13 @@ def run(args: argparse.Namespace) -> int:
         record["status"] = "complete"
         record["success_rate"] = float(np.mean([t["success_rate"] for t in record["tasks"]]))
         record["wall_s"] = round(time.perf_counter() - started, 3)  # this run's (tasks_resumed: not in it)
-        atomic_write_json(out / "eval.json", signed(record))
+        write_eval(out / EVAL_FILE, record)
     finally:
         stop.__exit__()
         close_shared_pool()  # the workers, and the in-process env check_fits may have left
         lock.release()
     print(
         f"{cfg.algo.name} stage {saved.stage} on {bench.name} ({plan.label} init states): success "
-        f"{record['success_rate']:.3f} over {len(plan.tasks)} task(s) -> {out / 'eval.json'}"
+        f"{record['success_rate']:.3f} over {len(plan.tasks)} task(s) -> {out / EVAL_FILE}"
     )
     return 0
