@@ -162,6 +162,32 @@ def test_a_run_waits_for_the_first_stage_another_process_is_training(demo_dir, t
     assert sorted(k for k in set(got) | set(want) if k != "config" and got.get(k) != want.get(k)) == []
 
 
+def test_a_resumed_first_stage_holds_its_key_and_takes_a_finished_one(demo_dir, tmp_path, monkeypatch):
+    """A run stopped inside its first stage and resumed must hold the stage's key like a fresh one
+    (else a parallel worker trains the same stage beside it), and take the stage another run has
+    finished meanwhile instead of training on."""
+    from spread.training.guards import TrainingInterrupted
+    from test_faults import stop_after_steps
+
+    cache, longer = tmp_path / "first_stages", ["train.first_stage_epochs=8"]  # one step an epoch
+    for algo in ("er", "spread"):  # both stopped inside the stage, nobody has finished it
+        with monkeypatch.context() as patch:
+            stop_after_steps(patch, 5)  # inside the first stage
+            with pytest.raises(TrainingInterrupted):
+                _run(algo, "smoke", longer, demo_dir, tmp_path / algo, cache)
+    held, hold = [], trainer_module.FirstStageCache.hold
+    monkeypatch.setattr(
+        trainer_module.FirstStageCache, "hold", lambda cache, key: held.append(key) or hold(cache, key)
+    )
+    trained = _run(
+        "er", "smoke", longer, demo_dir, tmp_path / "er", cache
+    )  # trains the stage on, then shares it
+    assert trained["timings"]["resumed"] == 1 and len(held) == 1 and "first_stage_shared" not in trained
+    loaded = _run("spread", "smoke", longer, demo_dir, tmp_path / "spread", cache)
+    assert loaded["first_stage_shared"] is True and len(held) == 2
+    assert loaded["success_matrix"][0] == trained["success_matrix"][0]
+
+
 def test_the_key_ignores_report_code_comments_and_docstrings_and_nothing_else(tmp_path):
     """Editing a report table or a comment keeps every cached first stage; editing code retires them."""
     package = tmp_path / "spread"

@@ -640,7 +640,8 @@ class Trainer:
         n_epochs = (cfg.train.first_stage_epochs if stage == 0 else 0) or cfg.train.n_epochs
         optimizer, schedule = self.make_optimizer(n_epochs, fresh_policy=stage == 0)
         stage_start = time.perf_counter()
-        if stage == 0 and progress is None and self._load_first_stage():
+        # resumed too: hold the key (a parallel run waits) or take the stage another run finished
+        if stage == 0 and self._load_first_stage():
             return
         if progress is None or progress["epoch"] < 0:
             self.method.start_task(self.ctx)
