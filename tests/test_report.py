@@ -726,7 +726,7 @@ def test_an_unwritable_report_out_is_one_line_naming_it(runs_root: Path, capsys)
     assert err.startswith("spread report: error: cannot write /sys/spread-report:") and "\n" not in err
 
 
-def test_figures_number_tasks_from_zero_and_label_curves_by_instruction(runs_root: Path, monkeypatch) -> None:
+def test_figures_number_tasks_from_zero_and_label_them_by_instruction(runs_root: Path, monkeypatch) -> None:
     """Tasks and steps are numbered as results.json, spread eval and TensorBoard number them."""
     from spread.report import figures
 
@@ -738,5 +738,8 @@ def test_figures_number_tasks_from_zero_and_label_curves_by_instruction(runs_roo
     figures.curves_figure(group, "tabletop_object", variants, Path("unused"))
     (_, matrix), (name, curves) = saved
     assert [t.get_text() for t in matrix.axes[0].get_xticklabels()][:2] == ["0", "1"]
+    # the first panel names the task each step learnt (one stream); the others keep numbers
+    assert [t.get_text() for t in matrix.axes[0].get_yticklabels()][:2] == ["0: do task 0", "1: do task 1"]
+    assert [t.get_text() for t in matrix.axes[1].get_yticklabels()][:2] == ["0", "1"]
     legend = [t.get_text() for t in curves.axes[len(variants) - 1].get_legend().get_texts()]
     assert name == "curves_tabletop_object" and legend[:2] == ["0: do task 0", "1: do task 1"]

@@ -212,7 +212,13 @@ def success_matrix_figure(group, benchmark, variants, out_dir):
                             color="black" if value > 60 else "white")  # fmt: skip
         ticks = np.arange(size)
         ax.set_xticks(ticks, [str(t) for t in ticks])
-        ax.set_yticks(ticks, [str(t) for t in ticks])
+        orders = {tuple(r.task_order) for r in variant.runs}
+        first_column = ax.get_subplotspec().is_first_col()
+        if first_column and len(orders) == 1:  # step τ learnt task τ of the one stream: name it
+            labels = [text if len(text) <= 36 else text[:35] + "…" for text in _task_labels(variant.runs[0])]
+            ax.set_yticks(ticks, labels[:size], fontsize=6)
+        else:
+            ax.set_yticks(ticks, [str(t) for t in ticks])
         ax.set_xlabel("evaluated task k")
         ax.set_ylabel("after learning step τ")
         ax.set_title(textwrap.fill(_seeds_text(variant), 48), fontsize=8)
