@@ -2,11 +2,11 @@
 # One-time (and idempotent) setup of a fresh Debian/Ubuntu machine or a developer checkout:
 #   1. Mesa's CPU renderers (EGL + OSMesa) so MuJoCo renders offscreen without a GPU,
 #   2. a virtual environment in .venv with the CPU build of PyTorch,
-#   3. this package with the extras named in SPREAD_EXTRAS (default: dev,libero).
+#   3. this package with the extras named in SPREAD_EXTRAS (default: dev,libero,lerobot).
 # Re-running is cheap: each step is skipped when its stamp matches.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS="${SPREAD_EXTRAS:-dev,libero}"
+EXTRAS="${SPREAD_EXTRAS:-dev,libero,lerobot}"
 PY="${PYTHON:-python3}"
 
 need_apt=()

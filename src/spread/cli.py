@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("spread.commands.report", "tables and figures like the paper's from run folders"),
     "eval": ("spread.commands.eval", "evaluate a saved policy on any benchmark and write OUT/eval.json"),
     "sweep": ("spread.commands.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in turn"),
+    "convert": ("spread.commands.convert", "demos from LIBERO-layout HDF5 to a LeRobotDataset, or back"),
     "selftest": ("spread.commands.selftest", "a few-second check that the installation works"),
 }
 

@@ -348,6 +348,10 @@ def record_demos(
         raise RecordingRequestError(f"need num_demos >= 1, image_size >= 8, workers >= 0; got {num_demos}, "
                                     f"{image_size}, {workers}")  # fmt: skip
     out_dir = Path(out_dir)
+    if (out_dir / "meta" / "info.json").is_file():  # a LeRobot dataset: its episodes, converted once
+        from spread.data.lerobot import lerobot_demo_files
+
+        return lerobot_demo_files(bench, out_dir, tasks, num_demos, image_size)
     check_folder(out_dir)
     make_dir(out_dir)  # a folder it cannot make (read-only, missing in /proc): RunWriteError, one line
     kwargs = dict(
