@@ -199,6 +199,9 @@ class LogConfig:
     wandb: bool = setting(False, "Weights & Biases (the wandb extra)")
     wandb_project: str = setting("spread", "W&B project")
     progress: bool = setting(True, "progress bars")
+    videos: bool = setting(
+        False, "film one episode of each stage-end evaluation: OUT/videos/*.mp4, and the log"
+    )
 
 
 @dataclass

@@ -12,7 +12,7 @@ from spread.training.config import ConfigError, from_dict
 from spread.training.run_lock import RunLock
 
 # what a run writes into OUT, and so what --force deletes (nothing else there is touched)
-OWNED = ("checkpoints", "policies", "policy", "tb", "results.json", "config.json")
+OWNED = ("checkpoints", "policies", "policy", "tb", "wandb", "videos", "results.json", "config.json")
 
 
 class RunFolderError(RuntimeError):

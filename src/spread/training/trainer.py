@@ -40,6 +40,7 @@ from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.files import sha256_file
 from spread.models.pretrained import PretrainedPolicy, PretrainedPolicyError
+from spread.models.text import task_embeddings
 from spread.results import RESULTS_FILE, new_results, write_results
 from spread.signals import StopRequest
 from spread.training.audit import GradientAudit
@@ -50,7 +51,6 @@ from spread.training.checkpoint import (
     save_policy,
     stage_policy_dir,
 )
-from spread.models.text import task_embeddings
 from spread.training.config import ConfigError, RunConfig, make_preset, resolve_config, validate
 from spread.training.first_stage import (
     SHARED_RESULT_KEYS,
@@ -303,6 +303,12 @@ class Trainer:
     # -- evaluation -------------------------------------------------------------------------
     def evaluate_task(self, policy, position: int, stage: int, selection: bool, seed: int) -> float:
         """Success rate of ``policy`` on the task at stream position ``position``."""
+        return float(self.evaluate_episodes(policy, position, stage, selection, seed).success_rate)
+
+    def evaluate_episodes(
+        self, policy, position: int, stage: int, selection: bool, seed: int, video_episodes=()
+    ):
+        """``evaluate_task``'s ``EvalResult``, with the frames of ``video_episodes``."""
         from spread.evaluation.policy_runner import PolicyRunner, evaluate_seeded
 
         cfg = self.cfg
@@ -320,6 +326,7 @@ class Trainer:
             n_workers=cfg.eval.n_envs,
             image_size=cfg.data.image_size,
             max_steps=cfg.eval.max_steps or None,
+            video_episodes=video_episodes,
         )
         self.results["timings"]["eval_s"] += time.perf_counter() - started
         if cfg.log.progress:  # evaluations take minutes on a CPU: say what just happened
@@ -330,7 +337,7 @@ class Trainer:
                 f"  eval task {position} ({language!r}) in stage {stage}: "
                 f"{sum(result.successes)}/{len(result.successes)} in {time.perf_counter() - started:.0f} s"
             )
-        return float(result.success_rate)
+        return result
 
     def _selection_eval(self, stage: int, epoch: int, record: bool, phase: int = 0) -> float:
         scores = []
@@ -341,7 +348,7 @@ class Trainer:
             if record:
                 self.results["curves"][position].append(rate)
                 self.results["curve_epochs"][position].append(epoch)
-                self.logger.scalar(f"curve/task{position}", rate, epoch, stage)
+                self.logger.scalar(f"curve/task{position}", rate, self.ctx.step)
         if record:
             self.write_results()
         return float(np.mean(scores))
@@ -504,7 +511,8 @@ class Trainer:
         losses = self.results["losses"].setdefault(str(stage), {})
         for name, value in means.items():
             losses.setdefault(name, []).append(value)
-            self.logger.scalar(f"loss/{name}", value, epoch, stage)
+        entries = {f"loss/{name}": value for name, value in means.items()}
+        self.logger.scalars({**entries, "progress/epoch": epoch}, self.ctx.step)
 
     def _record_audit(self, stage: int, epoch: int, phase: int = 0) -> None:
         summary = self.audit.epoch_summary()
@@ -512,11 +520,12 @@ class Trainer:
             return
         summary = {"epoch": epoch, "phase": phase, **summary}
         self.results.setdefault("audit", {}).setdefault(str(stage), []).append(summary)
-        self.logger.scalar("audit/clip_fraction", summary["clip_fraction"] or 0.0, epoch, stage)
+        entries = {"audit/clip_fraction": summary["clip_fraction"] or 0.0}
         for term, stats in summary["terms"].items():
             for key, value in stats.items():
                 if value is not None:
-                    self.logger.scalar(f"audit/{term}/{key}", value, epoch, stage)
+                    entries[f"audit/{term}/{key}"] = value
+        self.logger.scalars(entries, self.ctx.step)
 
     # -- checkpoints ------------------------------------------------------------------------
     def _checkpoint(self, progress: dict, optimizer=None, schedule=None, best_state=None) -> None:
@@ -571,6 +580,7 @@ class Trainer:
             return self.results
         if state is not None:
             self.results["timings"]["resumed"] = self.results["timings"].get("resumed", 0) + 1
+        self.logger.resume(self.ctx.step if state is not None else None)
         progress = (
             state["progress"] if state else {"stage": 0, "epoch": -1, "best_score": -1.0, "best_epoch": 0}
         )
@@ -583,6 +593,8 @@ class Trainer:
                     self._stop_if_requested(f"after stage {stage}")
                 state, progress = None, {"stage": stage + 1, "epoch": -1, "best_score": -1.0, "best_epoch": 0}
             self.results["metrics"] = self._metrics()
+            metrics = {f"metrics/{k}": v for k, v in self.results["metrics"].items() if isinstance(v, float)}
+            self.logger.scalars(metrics, self.ctx.step)
             self.results["status"] = "complete"
             self.results["timings"]["total_s"] = self.results["timings"].get("total_s", 0.0)
             self.results["timings"]["total_s"] += time.perf_counter() - started
@@ -615,6 +627,7 @@ class Trainer:
         if main:
             epochs = self.logger.progress(epochs, f"stage {stage + 1}/{len(self.stages)}")
         for epoch in epochs:
+            lr = optimizer.param_groups[0]["lr"]  # the epoch's first step's (warm-up moves it within)
             try:
                 means = self.train_epoch(optimizer, schedule, epoch, partial, stoppable=main)
             except StopAtStep as stop:
@@ -622,6 +635,7 @@ class Trainer:
                 self._checkpoint(progress, optimizer, schedule, best.state)
                 self._stop_if_requested(f"in epoch {epoch} of stage {stage}")
             partial = None
+            self.logger.scalar("train/lr", lr, self.ctx.step)
             if main:
                 self._record_losses(stage, epoch, means)
             self._record_audit(stage, epoch, phase=phase)
@@ -644,6 +658,7 @@ class Trainer:
         if stage == 0 and self._load_first_stage():
             return
         if progress is None or progress["epoch"] < 0:
+            self.logger.scalar("progress/stage", stage, self.ctx.step)
             self.method.start_task(self.ctx)
             if cfg.train.zero_shot_pass:
                 self._zero_shot_pass()
@@ -688,10 +703,14 @@ class Trainer:
             "augmenter": self.augmenter.state_dict(),
             "step": self.ctx.step,
         }
+        note = f"trained here and saved to the first-stage cache {self.first_stages.root}, key {key}"
         try:
             self.first_stages.save(key, snapshot, source=str(self.out))
         except OSError as exc:  # a cache that cannot be written costs the next run time, not this run
             warnings.warn(f"first stage not shared: {exc}", FirstStageWarning, stacklevel=2)
+            note = f"trained here, not shared ({exc}), key {key}"
+        self.logger.scalar("first_stage/loaded", 0.0, self.ctx.step)
+        self.logger.text("first_stage", note, self.ctx.step)
         self._first_stage_hold.close()  # a run waiting for this stage loads it now
 
     def _load_first_stage(self) -> bool:
@@ -713,9 +732,54 @@ class Trainer:
         self.ctx.step = snapshot["step"]
         best_state = {k: v.to(self.device) for k, v in snapshot["best_policy"].items()}
         self.results["first_stage_shared"] = True
+        self._log_loaded_first_stage(key)
         self._end_stage(0, best_state, snapshot["best_epoch"])
         self.results["timings"]["stages"].append(time.perf_counter() - started)
         return True
+
+    def _log_loaded_first_stage(self, key: str) -> None:
+        """Log a loaded first stage as the run that trained it did, at the same steps (each epoch
+        of the stage takes as many optimizer steps); a resumed run only the steps it has not."""
+        log = self.logger
+        if not log.enabled:
+            return
+        n_epochs = self.cfg.train.first_stage_epochs or self.cfg.train.n_epochs
+        per_epoch, since = self.ctx.step // n_epochs, log.first_new_step
+        log.scalar("first_stage/loaded", 1.0, 0)
+        log.text("first_stage", f"loaded from the first-stage cache {self.first_stages.root}, key {key}", 0)
+        if since == 0:
+            log.scalar("progress/stage", 0, 0)
+        for position in self.stages[0]:
+            for epoch, rate in zip(self.results["curve_epochs"][position], self.results["curves"][position]):
+                if epoch * per_epoch >= since:
+                    log.scalar(f"curve/task{position}", rate, epoch * per_epoch)
+        _, schedule = self.make_optimizer(n_epochs, fresh_policy=True)  # to replay the stage's lr
+        losses = self.results["losses"].get("0", {})
+        for epoch in range(1, n_epochs + 1):
+            if epoch * per_epoch < since:
+                continue
+            schedule.load_state_dict({"epoch": epoch - 1, "step_count": (epoch - 1) * per_epoch})
+            log.scalar("train/lr", schedule.rate(), epoch * per_epoch)
+            entries = {
+                f"loss/{name}": values[epoch - 1] for name, values in losses.items() if len(values) >= epoch
+            }
+            log.scalars({**entries, "progress/epoch": epoch}, epoch * per_epoch)
+
+    def _log_stage_end(self, stage: int, row: dict[int, float]) -> None:
+        """The success of every task seen so far (the matrix row) and the matrix as an image."""
+        entries = {f"success/task{position}": rate for position, rate in row.items()}
+        entries["success/mean"] = float(np.mean(list(row.values())))
+        self.logger.scalars(entries, self.ctx.step)
+        self.logger.success_matrix(self.results["success_matrix"], self.ctx.step)
+
+    def _log_video(self, stage: int, position: int, result) -> None:
+        """Episode 0 of a stage-end evaluation (``log.videos``): OUT/videos/*.mp4 and the log."""
+        from spread.evaluation.video import save_video
+
+        frames = result.videos[0]
+        outcome = "success" if result.successes[0] else "failure"
+        path = save_video(frames, self.out / "videos" / f"stage{stage}_task{position}_{outcome}.mp4")
+        self.logger.video(f"video/task{position}", frames, path, self.ctx.step)
 
     def _end_stage(self, stage: int, best_state: dict, best_epoch: int) -> None:
         self.policy.load_state_dict(best_state)
@@ -730,13 +794,18 @@ class Trainer:
         row = {}
         for position in self.logger.progress(seen, f"evaluate {len(seen)} task(s)"):
             seed = matrix_eval_seed(self.cfg.seed, position, stage)
-            row[position] = self.evaluate_task(
-                self.policy, position, stage_of[position], selection=False, seed=seed
+            film = [0] if self.cfg.log.videos else []  # frames the evaluation has anyway
+            result = self.evaluate_episodes(
+                self.policy, position, stage_of[position], selection=False, seed=seed, video_episodes=film
             )
+            row[position] = float(result.success_rate)
+            if result.videos:
+                self._log_video(stage, position, result)
         for tau in self.stages[stage]:  # a jointly learned stage fills each of its rows the same way
             for position, rate in row.items():
                 if position <= tau:
                     self.results["success_matrix"][tau][position] = rate
+        self._log_stage_end(stage, row)
         self._record_drift()
         save_policy(stage_policy_dir(self.out, stage), self.policy)
         self.write_results()
