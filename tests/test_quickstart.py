@@ -26,8 +26,9 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     assert main(["quickstart", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
     printed = capsys.readouterr().out
     assert "Table I" in printed and "preset smoke" in printed
+    lines = printed.splitlines()
     for algo in DEMO_ALGOS:
-        assert f"| {method_name(algo)} |" in printed
+        assert any(line.startswith(f"{method_name(algo)} ") for line in lines)  # the plain-text table
         results = out / "runs" / DEMO_BENCHMARK / algo / "seed0" / "results.json"
         results = json.loads(results.read_text())
         assert results["status"] == "complete"
@@ -36,6 +37,11 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     demo_files = sorted((data / demo_cache_name(DEMO_BENCHMARK, 32)).glob("*.hdf5"))
     assert len(demo_files) == 2  # the smoke preset learns 2 tasks
     assert (out / "report" / "report.md").is_file()
+    # the closing lines: each final policy's folder, and commands a user can type to evaluate and watch one
+    folders = [out / "runs" / DEMO_BENCHMARK / algo / "seed0" / "policy" for algo in DEMO_ALGOS]
+    assert all(f"  {folder}" in lines and (folder / "model.safetensors").is_file() for folder in folders)
+    assert f"  spread eval {folders[-1]} --init-states heldout" in lines
+    assert any(line.startswith(f"  spread eval {folders[-1]} --episodes 2 --videos --out ") for line in lines)
     assert (out / "report" / "figures" / f"success_matrix_{DEMO_BENCHMARK}.png").is_file()
 
     # rollout videos of each method's final policy, one per task

@@ -157,6 +157,30 @@ def test_best_bold_second_underlined_in_each_metric_direction(runs_root: Path) -
     assert "tabletop\\_object" in tex
 
 
+def test_the_terminal_table_is_plain_aligned_text_with_best_and_second_marked(runs_root: Path) -> None:
+    """What `spread quickstart`, `report` and `sweep` print: no Markdown or HTML, a suite's heading
+    over its columns, every row as wide as the header, '*' best and '+' second as the Markdown
+    table's bold and underline."""
+    from spread.report.tables import to_text
+
+    table = main_table(group_runs(load_runs([runs_root]).runs, default_config=default_config)[0])
+    text = to_text(table)
+    assert "**" not in text and "<u>" not in text and "|" not in text
+    title, heading, header, rule, *rows = text.splitlines()
+    assert heading.split() == ["tabletop_object", "tabletop_goal"] and header.split()[:3] == [
+        "Method",
+        "FWT",
+        "↑",
+    ]
+    body = rows[: len(table.row_labels)]
+    assert {len(line) for line in [header, rule, *body]} == {len(rule)}
+    for j, (_, metric) in enumerate(table.columns):
+        means = [row[j].mean for row in table.cells]
+        order = np.argsort(means)
+        best, second = (order[0], order[1]) if metric == "nbt" else (order[-1], order[-2])
+        assert f"{100 * means[best]:.1f}*" in body[best] and f"{100 * means[second]:.1f}+" in body[second]
+
+
 def test_cells_of_one_seed_show_no_error_and_latex_parentheses_balance(tmp_path: Path) -> None:
     root = tmp_path / "runs"
     for seed in range(2):

@@ -570,6 +570,6 @@ def run_sweep(
 
         finished = [o.spec.run_dir(out) for o in result.outcomes if o.state != "failed"]
         built = build_report(finished, out / "report")
-        log(built.markdown_tables())
+        log(built.text_tables())
         log(f"report written to {built.index}")
     return result

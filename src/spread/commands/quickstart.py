@@ -121,14 +121,29 @@ def run(args: argparse.Namespace) -> int:
         return 1
     report = build_report(finished, out / "report")
     print()
-    print(report.markdown_tables())
+    print(report.text_tables())
     print(
         "FWT: success while learning a task (higher is better). NBT: how much earlier tasks were "
         "forgotten (lower is better). AUC: both together (higher is better)."
     )
     print(f"full report (tables, figures): {report.index}")
+    print(closing_lines(finished, args.benchmark))
     print(f"spread quickstart: done in {(time.perf_counter() - start) / 60:.1f} min")
     return 1 if result.failed else 0
+
+
+def closing_lines(run_dirs: list[Path], benchmark: str) -> str:
+    """Where the final policies are, and the commands that evaluate and film them."""
+    lines = ["final policies (each folder stands alone: copy it anywhere, `spread eval` runs it):"]
+    lines += [f"  {run_dir / 'policy'}" for run_dir in run_dirs]
+    last = run_dirs[-1]
+    lines += [
+        "evaluate one on held-out init states:",
+        f"  spread eval {last / 'policy'} --init-states heldout",
+        "watch it (mp4 videos of a success and a failure per task, 128 px):",
+        f"  spread eval {last / 'policy'} --episodes 2 --videos --out {last / 'eval' / 'watch'}",
+    ]
+    return "\n".join(lines)
 
 
 def announce_estimate(specs, data_root: Path) -> float:

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
                 raise
             print(f"spread report: error: {err}", file=sys.stderr)
             return 2
-    print(report.markdown_tables())
+    print(report.text_tables())
     for note in report.notes:
         print(f"note: {note}")
     print(f"report written to {report.index}")

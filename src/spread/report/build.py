@@ -16,7 +16,15 @@ from spread.report.figures import group_figures, paired_figure
 from spread.report.first_stages import first_stage_notes
 from spread.report.paired import PairedComparison, paired_comparisons, paired_markdown, paired_summary
 from spread.report.runs import LoadedRuns, load_runs
-from spread.report.tables import Table, ablation_tables, details_table, main_table, to_latex, to_markdown
+from spread.report.tables import (
+    Table,
+    ablation_tables,
+    details_table,
+    main_table,
+    to_latex,
+    to_markdown,
+    to_text,
+)
 from spread.results import ResultsError
 
 
@@ -41,8 +49,12 @@ class Report:
     evaluation_summary: list[dict] = field(default_factory=list)
 
     def markdown_tables(self) -> str:
-        """Every main table as Markdown (what `spread report` and `spread quickstart` print)."""
+        """Every main table as Markdown (report.md's)."""
         return "\n".join(to_markdown(g.main) for g in self.groups)
+
+    def text_tables(self) -> str:
+        """Every main table as plain text (what `spread report`, `sweep` and `quickstart` print)."""
+        return "\n".join(to_text(g.main) for g in self.groups)
 
 
 def build_report(

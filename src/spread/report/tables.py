@@ -235,6 +235,45 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+def to_text(table: Table) -> str:
+    """The table for a terminal: aligned columns under one heading per suite, no markup; the best
+    value of a column marked with '*', the second with '+'."""
+    common_n = _common_n(table)
+    metrics = ["Method"] + [
+        f"{HEADERS[metric]} {ARROWS[HIGHER_IS_BETTER[metric]]}" for _, metric in table.columns
+    ]
+    rows = [
+        [label]
+        + [
+            _format_cell(c, metric, common_n, lambda s: f"{s}*", lambda s: f"{s}+", lambda e: f"± {e}", "-")
+            for c, (_, metric) in zip(row, table.columns)
+        ]
+        for label, row in zip(table.row_labels, table.cells)
+    ]
+    widths = [max(len(line[i]) for line in [metrics, *rows]) for i in range(len(metrics))]
+    groups: list[tuple[str, list[int]]] = []  # each suite's heading over its columns
+    for i, (group, _) in enumerate(table.columns, start=1):
+        if groups and groups[-1][0] == group:
+            groups[-1][1].append(i)
+        else:
+            groups.append((group, [i]))
+    for group, cols in groups:  # a heading wider than its columns widens the last of them
+        span = sum(widths[c] for c in cols) + 2 * (len(cols) - 1)
+        widths[cols[-1]] += max(0, len(group) - span)
+
+    def render(line: list[str]) -> str:
+        return "  ".join([line[0].ljust(widths[0])] + [v.rjust(w) for v, w in zip(line[1:], widths[1:])])
+
+    heading = " " * widths[0] + "".join(
+        "  " + group.center(sum(widths[c] for c in cols) + 2 * (len(cols) - 1)) for group, cols in groups
+    )
+    lines = [table.title, heading.rstrip(), render(metrics), "  ".join("-" * w for w in widths)]
+    lines += [render(row) for row in rows]
+    lines.append(f"(* best, + second; seeds per cell: {common_n} unless marked)")
+    lines.extend(f"- {note}" for note in table.notes)
+    return "\n".join(lines) + "\n"
+
+
 _LATEX_SPECIALS = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}"}
 
 
