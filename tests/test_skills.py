@@ -121,3 +121,39 @@ def test_smoke_run_end_to_end(algo, tmp_path):
     assert results["status"] == "complete"
     assert results["success_matrix"][1][0] is not None
     assert {"lotus/skill_id", "lotus/subgoal", "lotus/kl"} <= set(results["losses"]["1"])
+
+
+def test_model_selection_keeps_the_meta_controller_of_the_epoch_it_selects(tmp_path, monkeypatch):
+    """The meta-controller is the model a LOTUS stage trains: the trainer's model selection keeps
+    it with each candidate epoch and restores the selected one, and no BC step touches the flat
+    policy the trainer built."""
+    from spread.skills.part import SkillHierarchy
+    from spread.training import run_training
+    from spread.training.trainer import Trainer
+
+    at_eval, at_end = {}, {}
+    select = Trainer._selection_eval
+
+    def scored(self, stage, epoch, record, phase=0):
+        meta = self.method.parts[0].meta
+        at_eval[stage, epoch] = {k: v.clone() for k, v in meta.state_dict().items()}
+        score = select(self, stage, epoch, record, phase)
+        return {0: 0.0, 1: 1.0}.get(epoch, 0.5) if stage == 1 else score  # stage 1 selects epoch 1
+
+    end = SkillHierarchy.end_task
+
+    def ended(self, ctx):
+        at_end[ctx.stage] = {k: v.clone() for k, v in self.meta.state_dict().items()}
+        end(self, ctx)
+
+    monkeypatch.setattr(Trainer, "_selection_eval", scored)
+    monkeypatch.setattr(SkillHierarchy, "end_task", ended)
+    results = run_training(
+        "tabletop_object", "lotus", 0, tmp_path / "lotus", "smoke",
+        ["algo.skill_epochs=1", "algo.skill_steps_per_epoch=1", "device.num_threads=1", "train.n_epochs=3",
+         f"data.demo_dir={tmp_path / 'demos'}"],
+    )  # fmt: skip
+    assert results["best_epochs"][1] == 1
+    same = [all(torch.equal(at_end[1][k], v) for k, v in at_eval[1, e].items()) for e in (1, 2, 3)]
+    assert same == [True, False, False]  # epoch 1's meta-controller, not the last one trained
+    assert "bc" not in results["losses"]["1"]  # no behaviour-cloning step on the flat policy

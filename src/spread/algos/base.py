@@ -68,6 +68,17 @@ class Part:
     # gradient edit, no state), so that stage is plain behaviour cloning and may be shared
     # between methods (spread/training/first_stage.py); a part that does not say so is not shared
     plain_first_stage: ClassVar[bool] = False
+    # False when the part trains a model of its own in place of the trainer's policy (BUDS' and
+    # LOTUS's hierarchy): the step then takes no behaviour-cloning term on that policy, and model
+    # selection keeps the part's ``selected_state`` with the policy's weights
+    trains_policy: ClassVar[bool] = True
+
+    def selected_state(self, ctx: TrainContext) -> dict[str, torch.Tensor]:
+        """The tensors model selection keeps and restores together with the policy's weights."""
+        return {}
+
+    def load_selected_state(self, state: dict[str, torch.Tensor], ctx: TrainContext) -> None:
+        pass
 
     def start_task(self, ctx: TrainContext) -> None:
         pass
@@ -122,6 +133,20 @@ class Method:
     def shares_first_stage(self) -> bool:
         """Whether the first stage is plain behaviour cloning, the same for every such method."""
         return not self.joint_all_tasks and all(p.plain_first_stage for p in self.parts)
+
+    @property
+    def trains_policy(self) -> bool:
+        """Whether the trainer's policy is what the method trains (its behaviour-cloning term)."""
+        return all(p.trains_policy for p in self.parts)
+
+    def selected_state(self, ctx: TrainContext) -> dict[str, torch.Tensor]:
+        return {f"{i}.{k}": v for i, p in enumerate(self.parts) for k, v in p.selected_state(ctx).items()}
+
+    def load_selected_state(self, state: dict[str, torch.Tensor], ctx: TrainContext) -> None:
+        for i, part in enumerate(self.parts):
+            own = {k.split(".", 1)[1]: v for k, v in state.items() if k.split(".", 1)[0] == str(i)}
+            if own:
+                part.load_selected_state(own, ctx)
 
     def start_task(self, ctx: TrainContext) -> None:
         for part in self.parts:

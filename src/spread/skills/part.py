@@ -10,13 +10,13 @@ Per stage, in the trainer's hooks (docs/training.md, "BUDS and LOTUS"):
   extend_batch the step's batch becomes a batch of the meta-controller's windows (new task and
                replayed demonstrations)
   loss_terms   ``lotus/skill_id``, ``lotus/subgoal``, ``lotus/kl``; ``after_step`` steps the
-               meta-controller's own AdamW (the trainer's optimizer holds only its flat policy)
+               meta-controller's own AdamW
   eval_policy  every evaluation acts through the hierarchical policy
-  end_task     the meta-controller of the epoch the trainer selected (matched by the flat
-               policy's weights, which the trainer restores) is kept
+  selected_state  the meta-controller's weights, which the trainer's model selection keeps with
+               each candidate epoch and restores for the epoch it selects
 
-The trainer still trains its flat ResNet-T on the same windows (its ``bc`` term): the hooks give a
-part no way to replace the policy the trainer trains and selects; that policy is never evaluated.
+``trains_policy = False``: the trainer takes no behaviour-cloning step on its flat ResNet-T (which
+stays as built and is never evaluated); the meta-controller is the model its epochs train.
 """
 
 from __future__ import annotations
@@ -42,10 +42,6 @@ GRAD_CLIP = 100.0  # LIBERO's train.grad_clip, which LOTUS's sub-skills and meta
 FRAME_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "actions")
 
 
-def _fingerprint(model: nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten()[:64].float().cpu() for p in model.parameters()])
-
-
 def gather(task: TaskSegments, rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """Frames of ``rows`` (W, L) of one task's dataset, as the trainer's uint8 batches."""
     ds = task.dataset
@@ -62,6 +58,8 @@ def _cat(parts: list[dict]) -> dict:
 
 class SkillHierarchy(Part):
     """BUDS (``continual=False``) or LOTUS (``continual=True``) over the trainer's stages."""
+
+    trains_policy = False  # the meta-controller (and the skills, in start_task) are what it trains
 
     def __init__(self, cfg, continual: bool):
         """``cfg``: the run's ``algo`` section; its ``SkillSettings`` keys are read here, once."""
@@ -80,8 +78,6 @@ class SkillHierarchy(Part):
         self.meta: MetaController | None = None
         self.policy: HierarchicalPolicy | None = None
         self.optimizer = None
-        self.snapshots: list[tuple[torch.Tensor, dict]] = []
-        self.selecting = False
         self._features = None
 
     # -- building ---------------------------------------------------------------------------
@@ -268,7 +264,6 @@ class SkillHierarchy(Part):
         self.generator = torch.Generator().manual_seed(ctx.seed * 31 + ctx.stage)
         self._prepare_meta(ctx)
         self.optimizer = torch.optim.AdamW(self.meta.parameters(), lr=self.cfg.meta_lr, weight_decay=1e-4)
-        self.snapshots, self.selecting = [], True
 
     def extend_batch(self, batch: dict, ctx: TrainContext) -> dict:
         return self._meta_batch(len(batch["actions"]))
@@ -287,19 +282,16 @@ class SkillHierarchy(Part):
         self.optimizer.zero_grad(set_to_none=True)
 
     def eval_policy(self, policy: nn.Module, stage: int, ctx: TrainContext) -> nn.Module:
-        if self.selecting:
-            mark = _fingerprint(ctx.policy)
-            if not self.snapshots or not torch.equal(self.snapshots[-1][0], mark):
-                self.snapshots.append((mark, copy.deepcopy(self.meta.state_dict())))
         self.policy.reset()
         return self.policy
 
+    def selected_state(self, ctx: TrainContext) -> dict[str, torch.Tensor]:
+        return {} if self.meta is None else {f"meta.{k}": v for k, v in self.meta.state_dict().items()}
+
+    def load_selected_state(self, state: dict[str, torch.Tensor], ctx: TrainContext) -> None:
+        self.meta.load_state_dict({k.removeprefix("meta."): v for k, v in state.items()})
+
     def end_task(self, ctx: TrainContext) -> None:
-        mark = _fingerprint(ctx.policy)
-        for snapshot_mark, state in self.snapshots:
-            if torch.equal(snapshot_mark, mark):  # the epoch the trainer's model selection kept
-                self.meta.load_state_dict(state)
-        self.snapshots, self.selecting = [], False
         self.learnt += self.stage_tasks
         self.stage_tasks = []
 
@@ -318,8 +310,6 @@ class SkillHierarchy(Part):
             "skills": [dict(s.state_dict()) for s in self.skills],
             "meta": dict(self.meta.state_dict()),
             "optimizer": self.optimizer.state_dict() if self.optimizer is not None else None,
-            "snapshots": [[mark, dict(state)] for mark, state in self.snapshots],
-            "selecting": self.selecting,
             "generator": self.generator.get_state() if self.stage_tasks else None,
         }
 
@@ -347,8 +337,6 @@ class SkillHierarchy(Part):
         for skill, saved in zip(self.skills, state["skills"]):
             skill.load_state_dict(saved)
         self.meta.load_state_dict(state["meta"])
-        self.snapshots = [(mark, saved) for mark, saved in state["snapshots"]]
-        self.selecting = state["selecting"]
         if self.stage_tasks:
             self.generator = torch.Generator()
             self.generator.set_state(state["generator"])

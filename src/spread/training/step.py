@@ -1,7 +1,8 @@
 """One optimizer step of the one training loop, for every method.
 
-The behaviour-cloning term plus the method's named terms, backward, the whole gradient clipped,
-the method's gradient edits (PackNet's masks), AdamW, the schedule, the method's parameter edits.
+The behaviour-cloning term (unless a part trains a model of its own) plus the method's named
+terms, backward, the whole gradient clipped, the method's gradient edits (PackNet's masks), AdamW,
+the schedule, the method's parameter edits.
 The trainer calls it for every batch (``Trainer.train_step`` adds its guard and audit); tests of
 the parts call it on hand-made batches, so what they check is the step the trainer takes.
 """
@@ -40,8 +41,10 @@ def train_step(
     Nothing here reads a value back from the device.
     """
     with autocast or contextlib.nullcontext(), trusted_inputs():
-        output = forward(batch)
-        terms = {"bc": -output.dist.log_prob(batch["actions"]).mean()}
+        output, terms = None, {}
+        if method.trains_policy:  # else a part trains its own model (BUDS, LOTUS): no flat BC
+            output = forward(batch)
+            terms["bc"] = -output.dist.log_prob(batch["actions"]).mean()
         terms.update(method.loss_terms(batch, output, ctx))
     total = sum(terms.values())
     if audit is not None and audit.due(ctx.step, first_of_stage):

@@ -75,6 +75,7 @@ from spread.training.step import train_step
 
 PROBE_WINDOWS = 32  # fixed probe batch for representation drift
 FINAL_POLICY_DIR = "policy"  # beside results.json: the final policy, a folder that stands alone
+METHOD_STATE_PREFIX = "method/"  # selected tensors of a method's own model (no module name has a /)
 
 
 # ----------------------------------------------------------------------------------- small helpers
@@ -505,7 +506,7 @@ class Trainer:
         optimizer, schedule = self.make_optimizer(n_epochs)
         best = self._train_phase(stage, n_epochs, optimizer, schedule, Selection(-1.0, 0, None), phase=1)
         if best.state is not None:
-            self.policy.load_state_dict(best.state)
+            self._restore_selected(best.state)
 
     def _record_losses(self, stage: int, epoch: int, means: dict[str, float]) -> None:
         losses = self.results["losses"].setdefault(str(stage), {})
@@ -642,7 +643,7 @@ class Trainer:
             if is_eval_epoch(epoch, n_epochs, cfg.eval.every):
                 score = self._selection_eval(stage, epoch, record=main, phase=phase)
                 if score > best.score or (cfg.eval.keep == "last" and epoch == n_epochs):
-                    best = Selection(score, epoch, copy.deepcopy(self.policy.state_dict()))
+                    best = Selection(score, epoch, self._selected_state())
             schedule.after_epoch()
             if main:
                 self._checkpoint(best.progress(stage, epoch), optimizer, schedule, best.state)
@@ -663,7 +664,7 @@ class Trainer:
             if cfg.train.zero_shot_pass:
                 self._zero_shot_pass()
             score = self._selection_eval(stage, 0, record=True)
-            best = Selection(score, 0, copy.deepcopy(self.policy.state_dict()))
+            best = Selection(score, 0, self._selected_state())
             first_epoch, partial = 1, None
             self._checkpoint(best.progress(stage, 0), optimizer, schedule, best.state)
             self._stop_if_requested(f"after the epoch-0 evaluation of stage {stage}")
@@ -781,8 +782,24 @@ class Trainer:
         path = save_video(frames, self.out / "videos" / f"stage{stage}_task{position}_{outcome}.mp4")
         self.logger.video(f"video/task{position}", frames, path, self.ctx.step)
 
+    def _selected_state(self) -> dict:
+        """What model selection keeps of an epoch: the policy's weights, and the tensors of a
+        model the method trains instead (under METHOD_STATE_PREFIX)."""
+        state = copy.deepcopy(self.policy.state_dict())
+        selected = self.method.selected_state(self.ctx)
+        state.update({METHOD_STATE_PREFIX + k: v.detach().clone() for k, v in selected.items()})
+        return state
+
+    def _restore_selected(self, state: dict) -> None:
+        own = {
+            k[len(METHOD_STATE_PREFIX) :]: v for k, v in state.items() if k.startswith(METHOD_STATE_PREFIX)
+        }
+        self.policy.load_state_dict({k: v for k, v in state.items() if not k.startswith(METHOD_STATE_PREFIX)})
+        if own:
+            self.method.load_selected_state(own, self.ctx)
+
     def _end_stage(self, stage: int, best_state: dict, best_epoch: int) -> None:
-        self.policy.load_state_dict(best_state)
+        self._restore_selected(best_state)
         for position in self.stages[stage]:
             self.results["best_epochs"][position] = best_epoch
         self.method.end_task(self.ctx)
