@@ -127,7 +127,7 @@ def test_model_selection_keeps_the_meta_controller_of_the_epoch_it_selects(tmp_p
     """The meta-controller is the model a LOTUS stage trains: the trainer's model selection keeps
     it with each candidate epoch and restores the selected one, and no BC step touches the flat
     policy the trainer built."""
-    from spread.skills.part import SkillHierarchy
+    from spread.algos.skill_hierarchy import SkillHierarchy
     from spread.training import run_training
     from spread.training.trainer import Trainer
 

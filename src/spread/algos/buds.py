@@ -3,7 +3,7 @@ on its own demonstrations (no continual skill library), the same replay (spread/
 
 from spread.algos.base import AlgoSettings, Method, register
 from spread.algos.settings import SkillSettings
-from spread.skills.part import SkillHierarchy
+from spread.algos.skill_hierarchy import SkillHierarchy
 
 
 @register("buds", settings=(SkillSettings,))

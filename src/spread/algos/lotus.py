@@ -3,7 +3,7 @@ a meta-controller over the lifelong stream, with replay of old demonstrations (s
 
 from spread.algos.base import AlgoSettings, Method, register
 from spread.algos.settings import SkillSettings
-from spread.skills.part import SkillHierarchy
+from spread.algos.skill_hierarchy import SkillHierarchy
 
 
 @register("lotus", settings=(SkillSettings,))

@@ -6,7 +6,9 @@
   clustering.py     segments clustered into skills (spectral, BUDS) and LOTUS's incremental rule
   windows.py        training windows inside segments, subgoal frames and the meta-controller's targets
   policies.py       the sub-skill policies, the meta-controller and the hierarchical policy
-  part.py           the training-loop part behind ``--algo lotus`` and ``--algo buds``
+
+The training-loop part behind ``--algo lotus`` and ``--algo buds`` is ``algos/skill_hierarchy.py``:
+this package knows nothing of the trainer's hooks.
 
 See docs/training.md, "BUDS and LOTUS".
 """
