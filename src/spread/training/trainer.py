@@ -165,6 +165,7 @@ class Trainer:
         self.cfg, self.out = cfg, Path(out)
         validate(cfg)
         self.bench = get_benchmark(cfg.benchmark)
+        # the policy's feature size depends on its size preset alone, not on the benchmark's dimensions
         validate(
             cfg, feature_dim=build_policy_config(cfg, 1, 1, 1).embed_dim, n_benchmark_tasks=self.bench.n_tasks
         )
@@ -250,7 +251,6 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self._load_data()
         self.policy_config = build_policy_config(cfg, self.joint_dim, self.gripper_dim, self.text_dim)
-        validate(cfg, feature_dim=self.policy_config.embed_dim)
         torch.manual_seed(cfg.seed)  # the policy's initial weights depend on the seed only
         self.policy = ResNetTPolicy(self.policy_config).to(self.device)
         self.forward = torch.compile(self.policy) if cfg.device.compile else self.policy
