@@ -395,7 +395,8 @@ def open_loop(
 ) -> None:
     """The policy's most likely action at every demonstrated step against the demonstrated one."""
     from spread.data.dataset import SequenceDataset
-    from spread.training.trainer import ensure_demos, resolve_demo_dir
+    from spread.data.demos import record_demos
+    from spread.training.trainer import resolve_demo_dir
 
     print(
         f"{results['algo']} on {results['benchmark']}, policy after stage {stage}: open-loop actions on "
@@ -405,7 +406,14 @@ def open_loop(
     policy.eval()
     order = results["task_order"]
     demo_dir = resolve_demo_dir(cfg, run_dir)
-    paths = ensure_demos(bench, demo_dir, learnt, cfg.data.n_demos, cfg.data.image_size, False)
+    paths = record_demos(
+        bench,
+        demo_dir,
+        tasks=learnt,
+        num_demos=cfg.data.n_demos,
+        image_size=cfg.data.image_size,
+        progress=False,
+    )
     for task, path in zip(learnt, paths):
         position = order.index(task)
         every = SequenceDataset.from_file(path, embeddings[position], seq_len=cfg.data.seq_len)

@@ -194,10 +194,10 @@ def test_probe_policy_instruction_sensitivity_matches_the_language_token_compute
 def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would_give(grid, tmp_path):
     from spread.benchmarks import get_benchmark
     from spread.data.dataset import SequenceDataset
+    from spread.data.demos import record_demos
     from spread.models.text import task_embeddings
     from spread.training.checkpoint import load_policy
     from spread.training.config import load_run_config
-    from spread.training.trainer import ensure_demos
 
     run_dir, results = copy_run(grid, "er", tmp_path)
     config = json.loads((run_dir / "config.json").read_text())
@@ -216,7 +216,13 @@ def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would
     cfg = load_run_config(run_dir)
     bench = get_benchmark(results["benchmark"])
     embedding = task_embeddings(cfg, bench, results["task_order"])[0]
-    (path,) = ensure_demos(bench, Path(cfg.data.demo_dir), results["task_order"][:1], 1, cfg.data.image_size)
+    (path,) = record_demos(
+        bench,
+        Path(cfg.data.demo_dir),
+        tasks=results["task_order"][:1],
+        num_demos=1,
+        image_size=cfg.data.image_size,
+    )
     dataset = SequenceDataset.from_file(path, embedding, seq_len=cfg.data.seq_len)
     policy = load_policy(run_dir / "policies" / "stage_1")
     length, seq = dataset.demo_lengths[0], cfg.data.seq_len

@@ -65,10 +65,3 @@ def test_a_resumed_schedule_continues_the_uninterrupted_one():
     resumed = TaskSchedule(second, n_epochs, 1e-3, 1e-4, warmup)
     resumed.load_state_dict(state)
     assert head + rates(resumed, second, n_epochs, steps, start_epoch=2) == straight
-
-
-def test_a_checkpoint_from_torchs_cosine_annealing_loads_past_any_warmup():
-    optimizer = new_optimizer()
-    schedule = TaskSchedule(optimizer, 10, 1e-3, 1e-4, warmup_steps=50)
-    schedule.load_state_dict({"last_epoch": 4, "base_lrs": [1e-3], "T_max": 10, "eta_min": 1e-4})
-    assert optimizer.param_groups[0]["lr"] == pytest.approx(reference_rate(10**6, 4, 10, 1e-3, 1e-4, 0))

@@ -252,21 +252,6 @@ def test_trainer_evaluates_with_the_seeds_and_init_states_a_replay_uses(tmp_path
     assert (matrix_eval_seed(0, 1, 1), selection_eval_seed(0, 1, 1, 10)) == (462622800, 2296718886)
 
 
-def test_a_run_resumed_from_before_per_episode_draws_says_so(tmp_path, demo_dir):
-    """Results restored from a checkpoint without ``eval_action_draws`` are marked as mixed."""
-    from spread.training.checkpoint import load_tree, save_tree
-
-    out = tmp_path / "run"
-    assert smoke("sequential", out, demo_dir)["eval_action_draws"] == "per_episode"
-    pointer = json.loads((out / "checkpoints" / "latest.json").read_text())
-    state_file = out / "checkpoints" / pointer["folder"] / "training_state.safetensors"
-    state = load_tree(state_file)
-    del state["results"]["eval_action_draws"]  # as a checkpoint written before the key existed
-    save_tree(state_file, state)
-    (state_file.parent / "checksums.json").unlink()  # which had no checksums either
-    assert smoke("sequential", out, demo_dir)["eval_action_draws"] == "shared_then_per_episode"
-
-
 def test_gradient_audit_lands_in_results_and_changes_nothing_learnt(tmp_path, demo_dir):
     settings = ["algo.feature_reduction=mean", "algo.policy_reduction=sum", "algo.teacher_mode=train_stats"]
     plain = smoke("spread", tmp_path / "plain", demo_dir, *settings)

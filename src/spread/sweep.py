@@ -377,8 +377,8 @@ def prepare_demos(specs: list[RunSpec], out: Path, log=print) -> None:
     Parallel runs would otherwise race to record the same files.
     """
     from spread.benchmarks import get_benchmark
+    from spread.data.demos import record_demos
     from spread.training.config import resolve_config
-    from spread.training.trainer import ensure_demos
 
     needs: dict[tuple, int] = {}
     for spec in specs:
@@ -391,7 +391,7 @@ def prepare_demos(specs: list[RunSpec], out: Path, log=print) -> None:
         bench = get_benchmark(benchmark)
         tasks = list(bench.task_orders()[order])[: n_tasks or None]
         log(f"sweep: demos for {benchmark} ({len(tasks)} tasks x {n_demos}, {image_size} px) in {demo_dir}")
-        ensure_demos(bench, Path(demo_dir), tasks, n_demos, image_size)
+        record_demos(bench, Path(demo_dir), tasks=tasks, num_demos=n_demos, image_size=image_size)
 
 
 def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int = 0) -> Outcome:

@@ -61,10 +61,7 @@ class TaskSchedule:
         return {"epoch": self.epoch, "step_count": self.step_count}
 
     def load_state_dict(self, state: dict) -> None:
-        if "last_epoch" in state:  # a checkpoint from before the warm-up: torch's CosineAnnealingLR
-            self.epoch, self.step_count = int(state["last_epoch"]), self.warmup_steps
-        else:
-            self.epoch, self.step_count = int(state["epoch"]), int(state["step_count"])
+        self.epoch, self.step_count = int(state["epoch"]), int(state["step_count"])
         self._apply()
 
 

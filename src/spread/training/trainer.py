@@ -38,6 +38,7 @@ import torch
 from spread.algos import TrainContext, build_method
 from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
+from spread.data.demos import record_demos
 from spread.files import sha256_file
 from spread.models.pretrained import PretrainedPolicy, PretrainedPolicyError
 from spread.models.text import task_embeddings
@@ -213,9 +214,10 @@ class Trainer:
         # every task's, for the final policy's folder: the stream's rows are the vectors above
         self.suite_embeddings = task_embeddings(cfg, self.bench, range(self.bench.n_tasks), encoder)
         demo_dir = resolve_demo_dir(cfg, self.out)
-        paths = ensure_demos(
-            self.bench, demo_dir, self.task_order, cfg.data.n_demos, cfg.data.image_size, cfg.log.progress
-        )
+        paths = record_demos(  # reuses finished files, resumes partial ones, records the rest
+            self.bench, demo_dir, tasks=self.task_order, num_demos=cfg.data.n_demos,
+            image_size=cfg.data.image_size, progress=cfg.log.progress,
+        )  # fmt: skip
         self.task_datasets = []
         for path, emb in zip(paths, embeddings):
             dataset = SequenceDataset.from_file(
@@ -552,8 +554,6 @@ class Trainer:
         policy_state, state = loaded
         self.policy.load_state_dict(policy_state)
         self.results = state["results"]
-        # a run begun before per-episode action draws evaluates with them from here on
-        self.results.setdefault("eval_action_draws", "shared_then_per_episode")
         self.ctx.stage = state["progress"]["stage"]
         self.method.load_state_dict(state["method"], self.ctx)
         set_rng_state(state["rng"])
@@ -888,17 +888,6 @@ class Trainer:
 
 
 # ----------------------------------------------------------------------------------- demos
-
-
-def ensure_demos(
-    bench, demo_dir: Path, tasks: list[int], n_demos: int, image_size: int, progress: bool = True
-) -> list[Path]:
-    """Each task's demo file in ``demo_dir``; ``record_demos`` reuses finished files, resumes partial ones."""
-    from spread.data.demos import record_demos
-
-    return record_demos(
-        bench, demo_dir, tasks=tasks, num_demos=n_demos, image_size=image_size, progress=progress
-    )
 
 
 def run_training(
