@@ -157,3 +157,42 @@ def test_model_selection_keeps_the_meta_controller_of_the_epoch_it_selects(tmp_p
     same = [all(torch.equal(at_end[1][k], v) for k, v in at_eval[1, e].items()) for e in (1, 2, 3)]
     assert same == [True, False, False]  # epoch 1's meta-controller, not the last one trained
     assert "bc" not in results["losses"]["1"]  # no behaviour-cloning step on the flat policy
+
+
+def test_a_lotus_run_stopped_inside_a_stage_resumes_to_the_same_results(tmp_path, monkeypatch):
+    """A stop request inside stage 1 (its skills trained, its meta-controller part way): the same
+    command resumes from the checkpoint and ends where an uninterrupted run ends."""
+    import signal
+
+    from spread.training import run_training
+    from spread.training.guards import TrainingInterrupted
+    from spread.training.trainer import Trainer
+
+    overrides = [
+        "algo.skill_epochs=1", "algo.skill_steps_per_epoch=1", "device.num_threads=1", "train.n_epochs=3",
+        f"data.demo_dir={tmp_path / 'demos'}",
+    ]  # fmt: skip
+    straight = run_training("tabletop_object", "lotus", 0, tmp_path / "straight", "smoke", overrides)
+    build = Trainer.build
+
+    def build_then_stop(self):  # a SIGTERM as its handler records it, at stage 1's third step
+        build(self)
+        after_step, calls = self.method.after_step, []
+
+        def counted(ctx):
+            after_step(ctx)
+            calls.extend([1] if ctx.stage == 1 else [])
+            if len(calls) == 3:
+                self.stop.signum = signal.SIGTERM
+
+        self.method.after_step = counted
+
+    out = tmp_path / "stopped"
+    with monkeypatch.context() as patch:
+        patch.setattr(Trainer, "build", build_then_stop)
+        with pytest.raises(TrainingInterrupted, match="of stage 1"):
+            run_training("tabletop_object", "lotus", 0, out, "smoke", overrides)
+    resumed = run_training("tabletop_object", "lotus", 0, out, "smoke", overrides)
+    assert resumed["timings"]["resumed"] == 1
+    same = {k: v for k, v in resumed.items() if k != "timings"}
+    assert same == {k: v for k, v in straight.items() if k != "timings"}
