@@ -8,9 +8,11 @@ and then does what a user would do next, usually the same command again:
   results.json (less "timings"), the demo files and the report equal an uninterrupted run's;
 - two `spread train` on one --out; two runs sharing one demo cache;
 - a truncated and a bit-flipped latest checkpoint, demo file and results.json;
-- a full disk (OUT on a small tmpfs, or a small RLIMIT_FSIZE where mounting is not allowed);
+- a full disk (OUT on a small tmpfs, or a small RLIMIT_FSIZE where mounting is not allowed): while
+  writing checkpoints, while recording the demos, and under `spread eval` (filled between tasks);
 - a read-only OUT (a read-only tmpfs remount as root, chmod otherwise);
-- NaN actions in a demo file; NaN injected into a training batch's observations and actions.
+- NaN actions in a demo file; NaN injected into a training batch's observations and actions;
+- an edited config.json (its digest no longer matches): `spread eval` and the same `spread train`.
 
 A case survives when nothing already written is lost (or the same command recovers it) and the
 user sees one line saying what happened, with a fitting exit status. Every run is in a workspace
@@ -55,12 +57,11 @@ TRAIN = [
     "data.demo_dir=demos", *DETERMINISTIC,
 ]  # fmt: skip
 SNAPSHOT_AT = N_EPOCHS + 1  # the checkpoint after stage 0: the run in progress most cases start from
-CASES = ("kills", "concurrent", "checkpoint", "demo", "results", "disk", "readonly", "nan")
+CASES = ("kills", "concurrent", "checkpoint", "demo", "results", "disk", "readonly", "nan", "config")
 PHASES = ("demo recording", "training step", "checkpoint write", "evaluation", "report")
-# the cases known to fail, and why (docs/architecture.md, "Fault suite")
-KNOWN_OPEN = {
-    "results.json, every single-bit flip": "JSON has no checksum: a flipped digit reads as another number",
-}
+# the cases known to fail, and why (docs/architecture.md, "Fault suite"); none since issue 38
+KNOWN_OPEN: dict[str, str] = {}
+EVAL = ["eval", "run", "--no-progress"]  # the reference run's last stage, on its own benchmark
 LAUNCHER = """
 import faulthandler, signal, sys
 faulthandler.register(signal.SIGUSR1, all_threads=True)  # the stack, asked for just before a SIGKILL
@@ -175,7 +176,7 @@ class Suite:
         """A fresh workspace, or a copy of ``source`` (the lock file stays behind, as a copy would)."""
         ws = self.root / name
         if source is None:
-            ws.mkdir(parents=True)
+            ws.mkdir(parents=True, exist_ok=True)  # it may be a mount point
         else:
             shutil.copytree(source, ws, ignore=shutil.ignore_patterns(".lock"), dirs_exist_ok=True)
         return ws
@@ -191,6 +192,31 @@ def mount_tmpfs(folder: Path, options: str) -> bool:
     folder.mkdir(parents=True, exist_ok=True)
     command = ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(folder)]
     return subprocess.run(command, capture_output=True).returncode == 0
+
+
+@contextlib.contextmanager
+def small_tmpfs(folder: Path, size_kb: int):
+    """A ``size_kb`` KiB tmpfs at ``folder`` while the block runs; yields False where mounting is not
+    allowed (then nothing is mounted)."""
+    mounted = mount_tmpfs(folder, f"size={size_kb}k")
+    try:
+        yield mounted
+    finally:
+        if mounted:
+            subprocess.run(["umount", "-l", str(folder)], capture_output=True)
+
+
+def fill_disk(folder: Path) -> Path:
+    """Take every free block of the file system ``folder`` is on, in the file ``folder/filler``."""
+    filler = folder / "filler"
+    with contextlib.suppress(OSError), open(filler, "ab", buffering=0) as handle:
+        while True:
+            handle.write(b"\0" * 4096)
+    return filler
+
+
+def resize(folder: Path, size: str) -> None:
+    subprocess.run(["mount", "-o", f"remount,size={size}", str(folder)], check=True)
 
 
 def report_args(out: str) -> list[str]:
@@ -818,11 +844,14 @@ def case_results(suite: Suite, ref: Reference) -> list[Row]:
 
 def results_flip_census(ref: Reference) -> Row:
     """Every single-bit flip of results.json, read as the report reads it (in this process)."""
+    from spread.integrity import digest_matches
     from spread.results import ResultsError, parse_results
 
     raw = (ref.ws / "run" / "results.json").read_bytes()
 
     def view(data):
+        if digest_matches(data) is False:  # read_results's check, without a file per flip
+            raise ResultsError("results.json", "content_sha256", "changed")
         run = parse_results(data, "results.json")
         return [
             getattr(run, k)
@@ -878,7 +907,90 @@ def case_disk(suite: Suite, ref: Reference) -> list[Row]:
     row.survived = row.survived and not problems and again.code == 0 and ref.same(ws)
     row.done += ", then with room the same command: it finished as the reference"
     row.saw = suite.show("; ".join([row.saw, *problems]))
-    return [row]
+    return [row, case_disk_recording(suite, ref), case_disk_eval(suite, ref)]
+
+
+def partial_demos(demos: Path) -> dict[str, int]:
+    """The complete demos (those with ``num_samples``) of each partial file; -1: it does not open."""
+    import h5py
+
+    counts = {}
+    for path in sorted(demos.glob("*.partial")):
+        try:
+            with h5py.File(path, "r") as handle:
+                counts[path.name] = sum("num_samples" in g.attrs for g in handle["data"].values())
+        except (OSError, KeyError):
+            counts[path.name] = -1
+    return counts
+
+
+def case_disk_recording(suite: Suite, ref: Reference) -> Row:
+    """A fresh run whose disk fills while it records its demos; then, with room, the same command."""
+    folder, preexec = suite.root / "full_disk_recording", None
+    demo_bytes = sum(p.stat().st_size for p in ref.demos.glob("*.hdf5"))
+    size_kb = int(demo_bytes * 1.1) // 1024 + 16  # the demos and config.json, less the room a demo asks
+    if suite.mount(folder, f"size={size_kb}k"):
+        how = f"a fresh OUT (run and an empty demo cache) on a {size_kb} KiB tmpfs"
+    else:
+        limit = demo_bytes // (2 * N_TASKS)  # half a demo file
+
+        def preexec():
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+        how = f"no mount allowed: RLIMIT_FSIZE of {limit} bytes (EFBIG for ENOSPC)"
+    ws = suite.workspace(folder.name)
+    done = suite.run(ws, TRAIN, preexec=preexec)
+    line = one_line(done)
+    said_full = (
+        line is not None and ("disk is full" in line or "File too large" in line) and ".partial" in line
+    )
+    kept, finished = partial_demos(ws / "demos"), len(list((ws / "demos").glob("*.hdf5")))
+    problems = [x for x in (demos_valid(ws / "demos"),) if x] + [
+        f"{n} does not open" for n, k in kept.items() if k < 0
+    ]
+    if folder in suite.mounts:
+        resize(folder, "64m")
+    again = suite.run(ws, TRAIN)
+    ok = done.code == 2 and said_full and not problems and again.code == 0 and ref.same(ws)
+    what = (
+        f"{how}: `spread train` records the demos first ({finished} file(s) finished and a partial one "
+        f"holding {', '.join(map(str, kept.values())) or 'no'} demo(s) kept); then with room the same "
+        "command: it finished as the reference"
+    )
+    return Row("full disk while recording", what, ok, suite.show("; ".join([seen(done, line), *problems])))
+
+
+def case_disk_eval(suite: Suite, ref: Reference) -> Row:
+    """`spread eval` of the complete run into an OUT whose disk fills after its first task."""
+    folder = suite.root / "full_disk_eval"
+    if not suite.mount(folder, "size=1m"):
+        return Row("`spread eval` on a full disk", "no mount allowed", None, "not testable without a tmpfs")
+    ws = suite.workspace("eval_disk", ref.ws)
+    out, before = folder / "eval", tree(ws / "run")
+    args = [*EVAL, "--out", str(out)]
+    proc = suite.start(ws, args)
+    while proc.poll() is None and not (out / "eval.json").exists():  # its first task is written
+        time.sleep(0.005)
+    filler = fill_disk(folder)
+    done = suite.finish(proc)
+    if done.code == 0:
+        return Row("`spread eval` on a full disk", "the disk filled after the evaluation ended", None, "")
+    line, kept = one_line(done), read_json(out / "eval.json") or {}
+    filler.unlink()
+    again = suite.run(ws, args)
+    final = read_json(out / "eval.json") or {}
+    ok = (
+        done.code == 2 and line is not None and "disk is full" in line and "eval.json" in line
+        and len(kept.get("tasks", [])) >= 1 and not changed(before, ws / "run")
+        and again.code == 0 and final.get("status") == "complete"
+        and final.get("tasks_resumed") == len(kept["tasks"])
+    )  # fmt: skip
+    what = (
+        f"OUT on a 1 MiB tmpfs, filled once the first task's eval.json was written; then with room the same "
+        f"command: it resumed after the {len(kept.get('tasks', []))} kept task(s) and finished"
+    )
+    return Row("`spread eval` on a full disk", what, ok, suite.show(seen(done, line)))
 
 
 @contextlib.contextmanager
@@ -943,6 +1055,31 @@ def case_nan(suite: Suite, ref: Reference) -> list[Row]:
     return rows
 
 
+def case_config(suite: Suite, ref: Reference) -> list[Row]:
+    """An edited config.json (its digest kept): `spread eval` refuses it; the same command restores it."""
+    ws = suite.workspace("config_edited", ref.ws)
+    path = ws / "run" / "config.json"
+    config = json.loads(path.read_text())
+    config["eval"]["n_episodes"] += 1  # a valid value, which the run did not use
+    path.write_text(json.dumps(config, indent=2) + "\n")
+    before = tree(ws / "run")
+    done = suite.run(ws, [*EVAL, "--out", "eval_out"])
+    line = one_line(done)
+    ok = (
+        done.code == 2 and line is not None and "run/config.json" in line and "digest" in line
+        and not changed(before, ws / "run") and not (ws / "eval_out").exists()
+    )  # fmt: skip
+    what = "`eval.n_episodes` of a complete run's config.json raised by one (a valid value); `spread eval`"
+    rows = [Row("edited config.json", what, ok, suite.show(seen(done, line)))]
+    again = suite.run(ws, TRAIN)
+    warning = one_line(again, "warning:")
+    restored = read_json(path) == read_json(ref.ws / "run" / "config.json")
+    ok = again.code == 0 and warning is not None and "config.json" in warning and restored and ref.same(ws)
+    what = "the same edit; the run's `spread train` command: config.json rewritten from results.json"
+    rows.append(Row("edited config.json", what, ok, suite.show(seen(again, warning))))
+    return rows
+
+
 # ----------------------------------------------------------------------------------- the suite
 
 
@@ -959,6 +1096,7 @@ def run_suite(out: Path, seed: int = 0, kills: int = 20, cases=CASES) -> list[Ro
             "disk": lambda: case_disk(suite, ref),
             "readonly": lambda: case_readonly(suite, ref),
             "nan": lambda: case_nan(suite, ref),
+            "config": lambda: case_config(suite, ref),
         }
         rows = []
         for name in cases:

@@ -234,3 +234,71 @@ def test_an_old_run_folder_with_every_methods_keys_still_resumes(tmp_path):
     (tmp_path / "run" / "config.json").write_text(json.dumps(old))
     prepare_run_folder(tmp_path / "run", migrated, force=False)  # the same run: no RunFolderError
     assert set(json.loads((tmp_path / "run" / "config.json").read_text())["algo"]) == method_keys("er")
+
+
+# ------------------------------------------------------------------ config.json's digest (issue 38)
+
+
+def edited(path, section: str, key: str, value) -> None:
+    """``section.key`` of a saved config.json changed by hand; its digest kept, as an editor keeps it."""
+    config = json.loads(path.read_text())
+    config[section][key] = value
+    path.write_text(json.dumps(config, indent=2))
+
+
+def test_config_json_carries_a_digest_and_an_edited_one_is_refused_naming_it(tmp_path):
+    from spread.integrity import DIGEST_KEY, digest_matches
+    from spread.training.config import load_run_config
+    from spread.training.run_folder import RunFolderError, prepare_run_folder
+
+    run, resolved = tmp_path / "run", resolve_config("tabletop_object", "er", 0, "smoke").to_dict()
+    prepare_run_folder(run, resolved, force=False)
+    saved = json.loads((run / "config.json").read_text())
+    assert digest_matches(saved) is True and {k: v for k, v in saved.items() if k != DIGEST_KEY} == resolved
+    assert load_run_config(run).to_dict() == resolved
+    prepare_run_folder(run, resolved, force=False)  # the same run: resumes there
+    edited(run / "config.json", "eval", "n_episodes", 3)  # valid, and not what the run used
+    path = run / "config.json"
+    with pytest.raises(ConfigError, match=rf"^{path}: its content does not match its digest.*results.json"):
+        load_run_config(run)
+    before = path.read_bytes()
+    with pytest.raises(RunFolderError, match=rf"^{path}: its content does not match its digest.*--force"):
+        prepare_run_folder(run, resolved, force=False)  # no results.json says which run it is
+    assert path.read_bytes() == before
+    prepare_run_folder(run, resolved, force=True)  # force: that run deleted, this one started
+    assert digest_matches(json.loads(path.read_text())) is True
+
+
+def test_the_same_command_rewrites_an_edited_config_json_that_results_json_vouches_for(tmp_path):
+    from spread.integrity import signed
+    from spread.training.config import load_run_config
+    from spread.training.run_folder import RunFolderError, prepare_run_folder
+
+    run, resolved = tmp_path / "run", resolve_config("tabletop_object", "er", 0, "smoke").to_dict()
+    prepare_run_folder(run, resolved, force=False)
+    (run / "results.json").write_text(json.dumps(signed({"status": "running", "config": resolved})))
+    edited(run / "config.json", "train", "lr", 0.5)
+    with pytest.warns(UserWarning, match=r"config.json: its content does not match its digest.*rewritten"):
+        prepare_run_folder(run, resolved, force=False)
+    assert load_run_config(run).to_dict() == resolved and (run / "results.json").exists()
+    other = resolve_config("tabletop_object", "er", 0, "smoke", ["train.lr=0.5"]).to_dict()
+    edited(run / "config.json", "train", "lr", 0.5)  # the edit and a command that asks for it: another run
+    with pytest.raises(RunFolderError, match="does not match its digest"):
+        prepare_run_folder(run, other, force=False)
+
+
+def test_a_config_json_from_before_digests_still_loads_and_resumes(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from spread.training.config import load_run_config
+    from spread.training.run_folder import prepare_run_folder
+
+    archived = Path(__file__).parent.parent / "docs" / "results" / "libero24" / "libero_object"
+    source = next(archived.glob("*/default/seed0/config.json"))
+    assert "content_sha256" not in json.loads(source.read_text())  # an archive's: written before digests
+    cfg = load_run_config(source.parent)
+    (tmp_path / "run").mkdir()
+    shutil.copyfile(source, tmp_path / "run" / "config.json")
+    prepare_run_folder(tmp_path / "run", cfg.to_dict(), force=False)  # the same run: no refusal
+    assert "content_sha256" in json.loads((tmp_path / "run" / "config.json").read_text())  # signed now

@@ -213,6 +213,7 @@ def test_without_its_run_config_a_policy_is_refused(trained, tmp_path, capsys):
     packnet = tmp_path / "packnet"
     shutil.copytree(run_dir, packnet, ignore=shutil.ignore_patterns("checkpoints"))
     config = json.loads((packnet / "config.json").read_text())
+    del config["content_sha256"]  # edited by hand: as a file without a digest, not refused as changed
     config["algo"]["name"] = "packnet"
     (packnet / "config.json").write_text(json.dumps(config))
     assert main(["eval", str(packnet)]) == 2

@@ -201,6 +201,7 @@ def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would
 
     run_dir, results = copy_run(grid, "er", tmp_path)
     config = json.loads((run_dir / "config.json").read_text())
+    del config["content_sha256"]  # edited by hand: as a file without a digest, not refused as changed
     config["data"]["n_demos"] = 1  # the file's second demo is then one the run did not train on
     (run_dir / "config.json").write_text(json.dumps(config))
     rows = [line.split(" | ") for line in probe(run_dir, "--open-loop").splitlines()]
@@ -335,6 +336,7 @@ def test_probe_policy_refuses_bn_draws_for_a_policy_without_batchnorm(grid, monk
 def test_probe_policy_refuses_packnet_whose_masks_the_saved_policy_lacks(grid, tmp_path):
     run_dir, _ = copy_run(grid, "er", tmp_path, algo="packnet")
     config = json.loads((run_dir / "config.json").read_text())
+    del config["content_sha256"]  # edited by hand: as a file without a digest, not refused as changed
     config["algo"]["name"] = "packnet"  # the run's own config says which method it is
     (run_dir / "config.json").write_text(json.dumps(config))
     result = subprocess.run(

@@ -6,6 +6,7 @@ import contextlib
 import importlib.util
 import json
 import os
+import pickle
 import random
 import resource
 import shutil
@@ -493,11 +494,12 @@ def test_a_truncated_demo_file_is_recorded_again_with_one_warning(finished_run, 
 def test_a_failure_inside_a_recording_worker_is_one_line(tmp_path, capsys):
     from spread.benchmarks import get_benchmark
     from spread.cli import main
-    from spread.data.demos import lock_path
     from spread.data.hdf5 import demo_file_name
 
     out = tmp_path / "demos"
-    lock_path(out / demo_file_name(get_benchmark(BENCH).task(0).name)).mkdir(parents=True)  # cannot be opened
+    # a folder where the demo file goes: re-recording it fails to delete it (a lock file that is a
+    # folder is a write error naming it since issue 38, not a failure inside the worker)
+    (out / demo_file_name(get_benchmark(BENCH).task(0).name)).mkdir(parents=True)
     argv = ["record", "--benchmark", BENCH, "--out", str(out), "--num-demos", "1", "--image-size", "32"]
     assert main([*argv, "--tasks", "0", "--workers", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
@@ -505,6 +507,139 @@ def test_a_failure_inside_a_recording_worker_is_one_line(tmp_path, capsys):
         "spread record: error: recording tabletop_object task 0 "
     )
     assert "IsADirectoryError" in err
+
+
+# ------------------------------------------------------------------ 7b. full disk: recording, eval (issue 38)
+# A real full disk (a small tmpfs, as the fault suite mounts it): HDF5 segfaulted on one (exit 139) before
+# the writer allocated a demo's room ahead of h5py, so these run `spread` in a child process.
+
+RECORD = ["record", "--benchmark", BENCH, "--tasks", "0", "--num-demos", "10", "--image-size", "32",
+          "--workers", "0", "--no-progress"]  # fmt: skip
+
+
+def spread_child(args, cwd=None, timeout=900) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in run_env().items() if k != "SPREAD_DEBUG"}
+    command = [sys.executable, "-m", "spread.cli", *map(str, args)]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def error_line(done: subprocess.CompletedProcess, command: str) -> str:
+    """The child's one stderr line (progress bars aside), asserted to be ``command``'s error, exit 2."""
+    lines = [line.split("\r")[-1].strip() for line in done.stderr.splitlines()]
+    lines = [line for line in lines if line and not line.startswith("Loading weights")]
+    assert done.returncode == 2 and "Traceback" not in done.stderr, (done.returncode, done.stderr[-3000:])
+    assert len(lines) == 1 and lines[0].startswith(f"spread {command}: error: cannot write "), lines
+    return lines[0]
+
+
+@contextlib.contextmanager
+def small_disk(folder: Path, size_kb: int):
+    with fault_suite.small_tmpfs(folder, size_kb) as mounted:
+        if not mounted:
+            pytest.skip("mounting a tmpfs is not allowed here (not root, or no CAP_SYS_ADMIN)")
+        yield folder
+
+
+def test_a_full_disk_while_recording_is_one_line_and_the_same_command_resumes(tmp_path):
+    reference = tmp_path / "reference"
+    assert spread_child([*RECORD, "--out", reference]).returncode == 0  # uninterrupted, with room
+    with small_disk(tmp_path / "disk", 1500) as disk:  # room for a few of the ten 32-px demos
+        done = spread_child([*RECORD, "--out", disk / "demos"])
+        line = error_line(done, "record")
+        (partial,) = (disk / "demos").glob("*.partial")
+        assert f"{partial}: the disk is full (No space left on device); its " in line, line
+        kept = fault_suite.partial_demos(disk / "demos")[partial.name]
+        assert (
+            f"its {kept} finished demo(s) are kept in it, and the same command resumes" in line and kept >= 1
+        )
+        fault_suite.resize(disk, "64m")
+        assert spread_child([*RECORD, "--out", disk / "demos"]).returncode == 0
+        assert fault_suite.same_demos(disk / "demos", reference)  # every demo kept, the rest recorded
+
+
+def test_a_full_disk_while_spread_train_records_is_one_line(tmp_path):
+    with small_disk(tmp_path / "disk", 900) as disk:  # room for one task's demos of the smoke preset
+        done = spread_child(train_argv(disk / "run", disk / "demos"))
+        line = error_line(done, "train")
+        assert ".partial: the disk is full (No space left on device); " in line and "same command" in line
+        assert fault_suite.demos_valid(disk / "demos") is None  # the finished file as it was
+
+
+def test_spread_eval_on_a_disk_that_fills_names_the_file_and_keeps_the_finished_tasks(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path)
+    with small_disk(tmp_path / "disk", 1024) as disk:
+        out = disk / "eval"
+        args = ["eval", run, "--out", out, "--no-progress"]
+        env = {k: v for k, v in run_env().items() if k != "SPREAD_DEBUG"}
+        child = subprocess.Popen([sys.executable, "-m", "spread.cli", *map(str, args)], env=env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        while child.poll() is None and not (out / "eval.json").exists():  # its first task is written
+            time.sleep(0.005)
+        filler = fault_suite.fill_disk(disk)
+        stdout, stderr = child.communicate(timeout=900)
+        line = error_line(subprocess.CompletedProcess(args, child.returncode, stdout, stderr), "eval")
+        assert line.startswith(f"spread eval: error: cannot write {out / 'eval.json'}: the disk is full"), (
+            line
+        )
+        assert "the same command resumes once there is room" in line
+        kept = json.loads((out / "eval.json").read_text())
+        assert kept["status"] == "running" and len(kept["tasks"]) == 1
+        assert not list(out.glob(".eval.json.tmp*"))  # no half-written file holds the space
+        filler.unlink()
+        assert spread_child(args).returncode == 0
+        final = json.loads((out / "eval.json").read_text())
+        assert final["status"] == "complete" and final["tasks_resumed"] == 1
+
+
+def test_spread_eval_on_a_full_disk_names_its_lock_file(finished_run, tmp_path, capsys, monkeypatch):
+    from spread.cli import main
+
+    monkeypatch.delenv("SPREAD_DEBUG", raising=False)
+    with small_disk(tmp_path / "disk", 64) as disk:
+        fault_suite.fill_disk(disk)
+        assert main(["eval", str(finished_run[0]), "--out", str(disk / "eval"), "--no-progress"]) == 2
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.strip().splitlines()]
+    (line,) = [line for line in err if not line.startswith("Loading weights")]  # the text encoder's bar
+    lock = disk / "eval" / ".lock"
+    assert line.startswith(f"spread eval: error: cannot write {lock}: the disk is full"), line
+
+
+def test_an_atomic_write_on_a_full_disk_names_the_file_and_what_was_kept(tmp_path):
+    import errno
+
+    from spread.files import DiskFullError, write_atomic
+
+    def full(tmp):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # a bare errno, as os.write raises it
+
+    path = tmp_path / "eval.json"
+    with pytest.raises(DiskFullError) as err:
+        write_atomic(path, full, kept="the 2 finished task(s) are in eval.json")
+    full_disk = "the disk is full (No space left on device)"
+    assert str(err.value) == f"cannot write {path}: {full_disk}; the 2 finished task(s) are in eval.json"
+    assert isinstance(err.value, RunWriteError) and not list(tmp_path.iterdir())
+    assert str(pickle.loads(pickle.dumps(err.value))) == str(err.value)  # from a worker process, intact
+
+
+def test_an_edited_config_json_is_one_line_from_eval_and_the_same_command_restores_it(
+    finished_run, demo_dir, tmp_path, capsys, monkeypatch
+):
+    from spread.cli import main
+
+    monkeypatch.delenv("SPREAD_DEBUG", raising=False)
+    out = copy_run(finished_run, tmp_path)
+    path, original = out / "config.json", (out / "config.json").read_text()
+    config = json.loads(original)
+    config["eval"]["n_episodes"] += 1  # a valid value the run did not use, its digest kept
+    path.write_text(json.dumps(config, indent=2))
+    assert main(["eval", str(out), "--out", str(tmp_path / "eval"), "--no-progress"]) == 2
+    err = [line.split("\r")[-1] for line in capsys.readouterr().err.strip().splitlines()]
+    (line,) = [line for line in err if not line.startswith("Loading weights")]  # the text encoder's bar
+    assert line.startswith(f"spread eval: error: {path}: its content does not match its digest"), line
+    assert not (tmp_path / "eval").exists()
+    with pytest.warns(UserWarning, match=r"config.json: its content does not match its digest.*rewritten"):
+        results = run_training(BENCH, "er", 0, out, "smoke", [f"data.demo_dir={demo_dir}"])
+    assert results["status"] == "complete" and json.loads(path.read_text()) == json.loads(original)
 
 
 # ------------------------------------------------------------------ 8. the whole suite, on real subprocesses

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 
 import h5py
 import numpy as np
@@ -298,3 +300,131 @@ def test_demo_file_error_survives_pickling(tmp_path):
 
     error = pickle.loads(pickle.dumps(DemoFileError(tmp_path / "f.hdf5", "data/demo_0/actions", "missing")))
     assert error.key == "data/demo_0/actions" and "f.hdf5 [data/demo_0/actions]: missing" in str(error)
+
+
+# ------------------------------------------------------------------ a full disk (issue 38)
+# HDF5 does not survive a write the disk refuses (tracebacks from deallocators, then a segfault), so
+# the writer allocates a demo's room before h5py writes it: these check that room is enough, that
+# none of it is left behind, and that a disk without it is one DiskFullError that keeps every demo.
+
+
+def test_the_room_a_demo_asks_for_bounds_what_it_adds_to_the_file(tmp_path):
+    from spread.data.hdf5 import HEADROOM, demo_bytes
+
+    path = tmp_path / "pick_it_demo.hdf5"
+    rng = np.random.default_rng(0)
+    with new_writer(path) as writer:
+        # incompressible images (gzip only adds), long and one-step episodes, enough demos to grow
+        # the group's index and heap
+        for i in range(120):
+            length = int(rng.choice([1, 2, 17, 40, 130])) if i % 3 else 1
+            actions, obs, states = make_episode(length, i, image_size=int(rng.choice([8, 32])))
+            arrays = {f"obs/{k}": v for k, v in obs.items()}
+            arrays.update(states=states, rewards=np.zeros(length, np.uint8), dones=np.zeros(length, np.uint8))
+            before = writer._file.id.get_filesize()
+            writer.append(actions, obs, states, attempt=i)
+            grown = writer._file.id.get_filesize() - before
+            assert grown <= demo_bytes(actions, arrays), (i, length, grown, demo_bytes(actions, arrays))
+            assert writer.partial.stat().st_size == writer._file.id.get_filesize()  # the rest given back
+        before = writer._file.id.get_filesize()
+        writer.finalize()
+    assert path.stat().st_size - before <= HEADROOM
+    assert inspect_demo_file(path, obs_keys=()).n_demos == 120
+
+
+def failing_fallocate(monkeypatch, after: int, code: int = errno.ENOSPC):
+    """``os.posix_fallocate`` as on a disk with room for ``after`` calls (the writer's open is one)."""
+    real, calls = os.posix_fallocate, []
+
+    def fallocate(fd, offset, length):
+        calls.append(length)
+        if len(calls) > after:
+            raise OSError(code, os.strerror(code))
+        return real(fd, offset, length)
+
+    monkeypatch.setattr(os, "posix_fallocate", fallocate)
+    return calls
+
+
+def test_a_full_disk_is_one_error_before_h5py_writes_and_the_partial_keeps_every_demo(tmp_path, monkeypatch):
+    from spread.files import DiskFullError
+
+    path = tmp_path / "pick_it_demo.hdf5"
+    episodes = [make_episode(n, seed) for seed, n in enumerate((5, 7, 3))]
+    failing_fallocate(monkeypatch, after=3)  # the open and two demos
+    with new_writer(path) as writer:
+        for actions, obs, states in episodes[:2]:
+            writer.append(actions, obs, states)
+        size = writer.partial.stat().st_size
+        with pytest.raises(DiskFullError) as err:
+            writer.append(*episodes[2])
+        assert writer.partial.stat().st_size == size  # nothing written
+    message = str(err.value)
+    full = "the disk is full (No space left on device)"
+    assert message.startswith(f"cannot write {partial_path(path)}: {full}; "), message
+    assert "its 2 finished demo(s) are kept in it, and the same command resumes after them" in message
+    monkeypatch.undo()
+    with new_writer(path, resume=True) as writer:  # with room: every demo kept
+        assert writer.n_demos == 2
+        writer.append(*episodes[2])
+        writer.finalize()
+    demos = read_task_demos(path, obs_keys=("agentview_rgb",))
+    assert all(np.array_equal(a, e[0]) for a, e in zip(demos.actions, episodes, strict=True))
+
+
+@pytest.mark.parametrize("where", ["new file", "resumed file", "finalize"])
+def test_a_full_disk_at_open_or_finalize_keeps_what_was_recorded(tmp_path, monkeypatch, where):
+    from spread.files import DiskFullError
+
+    path = tmp_path / "pick_it_demo.hdf5"
+    if where == "new file":
+        failing_fallocate(monkeypatch, after=0)
+        with pytest.raises(DiskFullError, match="no demo had been recorded in it yet"):
+            new_writer(path)
+        assert not partial_path(path).exists()  # an empty file would only hold space
+        return
+    writer = new_writer(path)
+    writer.append(*make_episode(4, 0))
+    if where == "resumed file":
+        writer.close()
+        failing_fallocate(monkeypatch, after=0)
+        with pytest.raises(DiskFullError, match=r"its 1 finished demo\(s\) are kept in it"):
+            new_writer(path, resume=True)
+    else:
+        failing_fallocate(monkeypatch, after=0)
+        with pytest.raises(DiskFullError, match=r"its 1 finished demo\(s\) are kept in it"):
+            writer.finalize()
+        writer.close()
+        assert not path.exists()
+    monkeypatch.undo()
+    with new_writer(path, resume=True) as writer:
+        assert writer.n_demos == 1
+
+
+def test_without_fallocate_the_free_space_is_checked(tmp_path, monkeypatch):
+    from spread.files import DiskFullError
+
+    path = tmp_path / "pick_it_demo.hdf5"
+    failing_fallocate(monkeypatch, after=0, code=errno.EOPNOTSUPP)  # a file system without it
+    with new_writer(path) as writer:
+        writer.append(*make_episode(4, 0))
+        stat = os.statvfs(tmp_path)
+        small = type("Stat", (), {"f_bavail": 1, "f_frsize": stat.f_frsize})()
+        monkeypatch.setattr(os, "statvfs", lambda _path: small)
+        with pytest.raises(DiskFullError, match=r"its 1 finished demo\(s\) are kept in it"):
+            writer.append(*make_episode(4, 1))
+
+
+def test_a_file_size_limit_on_resume_is_one_error_and_keeps_the_partial(tmp_path, monkeypatch):
+    from spread.files import DiskFullError, RunWriteError
+
+    path = tmp_path / "pick_it_demo.hdf5"
+    with new_writer(path) as writer:
+        writer.append(*make_episode(4, 0))
+    failing_fallocate(monkeypatch, after=0, code=errno.EFBIG)  # RLIMIT_FSIZE: not a full disk, still kept
+    with pytest.raises(RunWriteError, match=r"File too large; its 1 finished demo\(s\) are kept") as err:
+        new_writer(path, resume=True)
+    assert not isinstance(err.value, DiskFullError)
+    monkeypatch.undo()
+    with new_writer(path, resume=True) as writer:
+        assert writer.n_demos == 1

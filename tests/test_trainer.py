@@ -67,7 +67,7 @@ def test_smoke_every_method_end_to_end(algo, tmp_path, demo_dir):
     results = smoke(algo, out, demo_dir)
     check_schema(results, 2)
     assert json.loads((out / "results.json").read_text()) == signed(results)
-    assert json.loads((out / "config.json").read_text()) == results["config"]
+    assert json.loads((out / "config.json").read_text()) == signed(results["config"])
     assert results["config"]["algo"]["name"] == algo
     if algo == "multitask":
         assert results["stages"] == [[0, 1]]
@@ -135,6 +135,7 @@ def test_a_run_started_before_a_config_key_was_added_resumes(tmp_path, demo_dir)
     out = tmp_path / "run"
     done = smoke("er", out, demo_dir)
     saved = json.loads((out / "config.json").read_text())
+    del saved["content_sha256"]  # written before the digest, too: a hand edit of a signed one is refused
     del saved["device"]["sync_every"], saved["algo"]["memory_selection"]  # as written before those keys
     (out / "config.json").write_text(json.dumps(saved))
     again = smoke("er", out, demo_dir)  # resumes (here: finds it complete) instead of refusing

@@ -16,6 +16,10 @@ One process records a file at a time: ``record_task`` holds an ``fcntl`` lock on
 sharing the demo cache) says once that it waits, and then reuses the file the first one finished.
 A complete file is used without the lock, so a finished dataset may be read-only.
 
+A full disk: the writer allocates a demo's room before HDF5 writes it (``DemoWriter``), so a disk
+without it is one ``DiskFullError`` naming the partial file, which keeps every finished demo; the
+same command resumes from them once there is room.
+
 Stopping: under ``spread record``, SIGINT / SIGTERM stop every recording process after the demo
 it is on (``RecordingStopped``; the partial files keep every finished demo and the same command
 resumes), and a worker whose parent died stops the same way instead of recording on unseen.
@@ -40,7 +44,7 @@ import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM
 from spread.data.hdf5 import DemoFileError, DemoWriter, demo_file_name, inspect_demo_file, partial_path
-from spread.files import check_folder, make_dir, waiting_lock
+from spread.files import RunWriteError, check_folder, make_dir, waiting_lock
 from spread.signals import StoppedBySignal, StopRequest
 
 # The expert must solve at least this fraction of attempts, judged after MIN_ATTEMPTS_TO_JUDGE.
@@ -398,7 +402,7 @@ def record_demos(
             for k, future in zip(tasks, futures):
                 try:
                     paths.append(Path(future.result()))
-                except (ExpertFailure, DemoFileError):  # already name the task or the file
+                except (ExpertFailure, DemoFileError, RunWriteError):  # already name the task or the file
                     raise
                 except Exception as exc:  # a worker's bug, a full disk, a worker killed: one line
                     cause = " ".join(f"{type(exc).__name__}: {exc}".split())

@@ -16,11 +16,21 @@ the final name, so a file under its final name is always complete. ``num_samples
 written for a demo: a demo group without it is an interrupted write and is dropped on resume.
 Every array is written with HDF5's fletcher32 checksum (which any HDF5 reader checks), so a flipped
 bit fails the read with ``DemoFileError`` instead of loading as a wrong number.
+
+A full disk: HDF5 does not survive a write the disk refuses (the failure surfaces in deallocators,
+as tracebacks Python cannot catch, and the process then segfaults or aborts). So before h5py writes
+anything the writer allocates the room it may need past the file's end (``posix_fallocate``, a
+demo's uncompressed size plus its metadata), and gives back the unused rest after the flush. A disk
+without that room is a ``DiskFullError`` raised before h5py wrote a byte: the partial file stays as
+it was after its last demo, and the same command resumes from it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import math
 import os
 import re
 import warnings
@@ -32,12 +42,20 @@ import h5py
 import numpy as np
 
 from spread.benchmarks.base import ACTION_DIM, CAMERA_KEYS, OBS_KEYS
+from spread.files import DiskFullError, RunWriteError, make_dir, naming_write_errors, write_error
 
 PARTIAL_SUFFIX = ".partial"
 IMAGE_CONVENTIONS = ("upright", "flipped")
 _DEMO_NAME = re.compile(r"^demo_(\d+)$")
 # JSON-encoded attributes (LIBERO / robomimic store these as JSON strings)
 _JSON_ATTRS = ("problem_info", "env_args")
+# room allocated before h5py writes (DemoWriter._reserve): more than HDF5 can use, measured in
+# tests/test_hdf5.py, since a write past it on a full disk is the crash the room is there to prevent
+HEADROOM = 32 * 1024  # the file's own metadata: attributes, the group index, a grown B-tree
+PER_DATASET = 8 * 1024  # a dataset's object header, chunk index and attributes
+PER_CHUNK = 64  # a chunk's index entry, checksum and gzip's worst-case growth
+# posix_fallocate's "this file system cannot": then free space is checked instead
+_NO_FALLOCATE = frozenset({errno.EINVAL, errno.EOPNOTSUPP, errno.ENOSYS, errno.ENODEV, errno.ESPIPE})
 
 
 class DemoFileError(ValueError):
@@ -289,6 +307,25 @@ def _check_finite(path: Path, key: str, array: np.ndarray) -> None:
 # ----------------------------------------------------------------------------------------------- writing
 
 
+def demo_bytes(actions: np.ndarray, arrays: Mapping[str, np.ndarray]) -> int:
+    """At most the bytes one demo adds to a file: its arrays uncompressed, and their metadata."""
+    raw = actions.nbytes + sum(value.nbytes for value in arrays.values())
+    raw += arrays["states"][0].nbytes if "states" in arrays else 0  # init_state, an attribute
+    chunks = sum(math.ceil(len(value) / 16) for value in arrays.values() if value.ndim == 4)
+    return raw + raw // 100 + PER_CHUNK * chunks + PER_DATASET * (len(arrays) + 2) + HEADROOM
+
+
+def _kept(n_demos: int, n_bytes: int | None = None) -> str:
+    """What a full disk left of a partial demo file, for DiskFullError's line."""
+    need = f" (the next write needs up to {n_bytes / 1e6:.1f} MB)" if n_bytes else ""
+    if not n_demos:
+        return f"no demo had been recorded in it yet; the same command records it once there is room{need}"
+    return (
+        f"its {n_demos} finished demo(s) are kept in it, and the same command resumes after them once "
+        f"there is room{need}"
+    )
+
+
 class DemoWriter:
     """Append successful episodes to ``<path>.partial``; ``finalize()`` publishes ``<path>``.
 
@@ -320,7 +357,7 @@ class DemoWriter:
         self.partial = partial_path(self.path)
         self.compression = compression
         self._identity = (benchmark, task_name)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        make_dir(self.path.parent)
         self._file = self._open(resume)
         data = self._file.require_group("data")
         info = {"problem_name": task_name, "domain_name": benchmark, "language_instruction": language}
@@ -337,12 +374,21 @@ class DemoWriter:
         data.attrs["scripted"] = bool(scripted)
         data.attrs["benchmark_version"] = str(benchmark_version)
         self._data = data
-        self._file.flush()
+        self._flush()
 
     def _open(self, resume: bool) -> h5py.File:
         if resume and self.partial.exists():
             try:
                 handle = h5py.File(self.partial, "a")
+                if "data" in handle and isinstance(handle["data"], h5py.Group):
+                    complete = [n for n in handle["data"] if "num_samples" in handle["data"][n].attrs]
+                else:
+                    complete = []
+                try:  # before the first change: the file is as its last demo left it
+                    self._reserve(handle, HEADROOM, len(complete))
+                except RunWriteError:
+                    handle.close()
+                    raise
                 data = handle.require_group("data")
                 stored = (_decode(data.attrs.get("benchmark")), _decode(data.attrs.get("task_name")))
                 if data.attrs.keys() and stored != self._identity:
@@ -353,11 +399,52 @@ class DemoWriter:
                         del data[name]  # an episode whose write was interrupted
                 self._renumber(data)
                 return handle
+            except RunWriteError:
+                raise  # a disk without room (or over a size limit): its demos are kept for when it has
             except (OSError, KeyError, TypeError, ValueError) as exc:
                 warnings.warn(f"discarding unreadable partial demo file {self.partial}: {exc}", stacklevel=3)
         if self.partial.exists():
             self.partial.unlink()
-        return h5py.File(self.partial, "w")
+        with naming_write_errors(self.partial, _kept(0)):  # HDF5 fails cleanly here, before any file state
+            handle = h5py.File(self.partial, "w")
+        try:
+            self._reserve(handle, HEADROOM, 0)
+        except RunWriteError:
+            handle.close()
+            self.partial.unlink()  # empty: not worth the space it holds
+            raise
+        return handle
+
+    def _reserve(self, handle: h5py.File, n_bytes: int, n_demos: int) -> None:
+        """Allocate ``n_bytes`` on disk past the end of ``handle``'s file before h5py writes them
+        (see the module's docstring); a disk without them is a DiskFullError naming the file."""
+        fid = handle.id
+        end = fid.get_filesize()  # HDF5's end of file: the on-disk size may be larger, never smaller
+        try:
+            fd = fid.get_vfd_handle()
+        except Exception:  # noqa: BLE001 - a driver without a descriptor: check the free space
+            fd = None
+        try:
+            if not isinstance(fd, int) or not hasattr(os, "posix_fallocate"):
+                raise OSError(errno.EOPNOTSUPP, "no fallocate")
+            os.posix_fallocate(fd, end, n_bytes)
+            return
+        except OSError as exc:
+            if isinstance(fd, int):
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, end)  # what a failed allocation took, back
+            if exc.errno is not None and exc.errno not in _NO_FALLOCATE:
+                raise write_error(self.partial, exc.errno, _kept(n_demos, n_bytes)) from None
+        stat = os.statvfs(self.partial.parent)
+        if stat.f_bavail * stat.f_frsize < n_bytes:
+            raise DiskFullError(self.partial, errno.ENOSPC, _kept(n_demos, n_bytes))
+
+    def _flush(self) -> None:
+        """Flush, then give back the room ``_reserve`` allocated that HDF5 did not use."""
+        self._file.flush()
+        with contextlib.suppress(Exception):  # only space is at stake; the file is whole without it
+            fid = self._file.id
+            os.ftruncate(fid.get_vfd_handle(), fid.get_filesize())
 
     @staticmethod
     def _renumber(data: h5py.Group) -> None:
@@ -414,6 +501,7 @@ class DemoWriter:
                 if value.dtype != np.uint8 or value.ndim != 4 or value.shape[-1] != 3:
                     raise ValueError(f"{key} must be uint8 (T, H, W, 3); got {value.dtype} {value.shape}")
         index = self.n_demos
+        self._reserve(self._file, demo_bytes(actions, arrays), index)
         group = self._data.create_group(f"demo_{index}")
         # fletcher32: a flipped bit fails the read (DemoFileError) instead of training on a wrong number
         group.create_dataset("actions", data=actions, fletcher32=True)
@@ -432,7 +520,7 @@ class DemoWriter:
         for key, value in demo_attrs.items():
             group.attrs[key] = value
         group.attrs["num_samples"] = length  # last: marks the demo complete
-        self._file.flush()
+        self._flush()
         return index
 
     def finalize(self) -> Path:
@@ -442,8 +530,10 @@ class DemoWriter:
         names = _demo_names(self._data)
         if not names:
             raise ValueError(f"{self.partial}: refusing to finalize a file with no demos")
+        self._reserve(self._file, HEADROOM, len(names))
         self._data.attrs["num_demos"] = len(names)
         self._data.attrs["total"] = int(sum(int(self._data[n].attrs["num_samples"]) for n in names))
+        self._flush()  # before closing: a closed file can no longer say where it ends
         self._file.close()
         self._file = None
         os.replace(self.partial, self.path)

@@ -31,6 +31,7 @@ from typing import Any, Literal
 
 from spread.algos import settings as algo_settings
 from spread.algos.settings import setting
+from spread.integrity import CHANGED, DIGEST_KEY, digest_matches
 
 
 def algo_names() -> tuple[str, ...]:
@@ -657,16 +658,20 @@ def resolve_config(
 
 
 def load_run_config(run_dir: str | Path) -> RunConfig:
-    """A run folder's config.json, validated; one that cannot be used is a ConfigError naming it."""
+    """A run folder's config.json, validated and its digest checked; one that cannot be used is a
+    ConfigError naming it."""
     path = Path(run_dir) / "config.json"
     try:
         data = json.loads(path.read_bytes())
     except (OSError, ValueError, RecursionError) as exc:  # missing, unreadable, not UTF-8, not JSON
         raise ConfigError(f"{path}: not a readable JSON file ({exc})") from None
+    if digest_matches(data) is False:  # an edit or a flipped bit would pass for the run's own value
+        again = "rerunning the run's `spread train` command rewrites it from its results.json"
+        raise ConfigError(f"{path}: {CHANGED} ({again})")
     try:
         if not isinstance(data, dict):
             raise ConfigError(f"expected a mapping of config sections, got {type(data).__name__}")
-        cfg = from_dict(data)
+        cfg = from_dict({k: v for k, v in data.items() if k != DIGEST_KEY})  # a file before digests: none
         validate(cfg)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

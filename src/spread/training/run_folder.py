@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
 from spread.files import atomic_write_json, check_folder, make_dir
+from spread.integrity import CHANGED, DIGEST_KEY, digest_matches, signed
 from spread.training.config import ConfigError, from_dict
 from spread.training.run_lock import RunLock
 
@@ -25,16 +27,27 @@ def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None
     The same config (keys added to the code since the run started count as their defaults): the
     run resumes there, and config.json is rewritten complete. Another one: ``RunFolderError``
     naming what differs, unless ``force``, which deletes the old run's files (never while another
-    process trains it).
+    process trains it). config.json carries a digest of its content (as results.json does): one
+    changed after it was written is rewritten, with a warning, when the run's results.json says
+    it is this run; otherwise it is refused, naming it, unless ``force``.
     """
     out = Path(out)
     check_folder(out)
     config_path = out / "config.json"
     if config_path.is_file():
-        try:
-            existing = with_defaults(json.loads(config_path.read_text()))
-        except json.JSONDecodeError:
-            existing = None
+        saved = read_json(config_path)
+        if digest_matches(saved) is False and force:
+            saved = None  # says nothing of the run it was: that run is deleted below
+        elif digest_matches(saved) is False:
+            if with_defaults(results_config(out)) != resolved:
+                raise RunFolderError(
+                    f"{config_path}: {CHANGED}, and the run's results.json does not say it is this run; "
+                    "restore it, choose another --out, or pass --force (force=True) to delete that run and "
+                    "start this one"
+                )
+            warnings.warn(f"{config_path}: {CHANGED}; rewritten from results.json", stacklevel=3)
+            saved = resolved
+        existing = with_defaults(unsigned(saved))
         if existing != resolved:
             if not force:
                 raise RunFolderError(
@@ -51,7 +64,28 @@ def prepare_run_folder(out: Path, resolved: dict[str, Any], force: bool) -> None
     elif (out / "results.json").exists() and not force:
         raise RunFolderError(f"{out} has a results.json but no config.json; pass --force to overwrite it")
     make_dir(out)
-    atomic_write_json(config_path, resolved)
+    atomic_write_json(config_path, signed(resolved))
+
+
+def read_json(path: Path) -> Any:
+    """``path``'s JSON content; None for a file that is not JSON (or not UTF-8 text)."""
+    try:
+        return json.loads(path.read_bytes())
+    except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
+        return None
+
+
+def unsigned(config: Any) -> Any:
+    """A saved config without its digest (which is no config key)."""
+    return {k: v for k, v in config.items() if k != DIGEST_KEY} if isinstance(config, dict) else config
+
+
+def results_config(out: Path) -> Any:
+    """The config the run's results.json holds, if that file is intact (its digest matches); else None."""
+    results = read_json(out / "results.json") if (out / "results.json").is_file() else None
+    if not isinstance(results, dict) or digest_matches(results) is False:
+        return None
+    return results.get("config")
 
 
 def with_defaults(config: Any) -> Any:

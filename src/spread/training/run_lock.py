@@ -17,7 +17,7 @@ import time
 import warnings
 from pathlib import Path
 
-from spread.files import make_dir
+from spread.files import RunWriteError, make_dir, naming_write_errors
 
 LOCK_NAME = ".lock"
 
@@ -38,7 +38,8 @@ class RunLock:
         if self._fd is not None:
             return self
         make_dir(self.out)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        with naming_write_errors(self.path):  # a full disk: one line naming .lock, not a bare errno
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -55,9 +56,14 @@ class RunLock:
             "host": socket.gethostname(),
             "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
-        os.fsync(fd)
+        try:
+            with naming_write_errors(self.path):
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
+                os.fsync(fd)
+        except RunWriteError:
+            os.close(fd)
+            raise
         self._fd = fd
         return self
 
