@@ -13,7 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from spread.data.demos import ExpertFailure, _parse_tasks, add_arguments, record_demos
+from spread.commands.record import _parse_tasks, add_arguments
+from spread.data.demos import ExpertFailure, record_demos
 from spread.data.hdf5 import DemoWriter, partial_path, read_task_demos
 from test_evaluation import ToyBench
 

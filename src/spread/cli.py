@@ -26,7 +26,7 @@ import warnings
 COMMANDS: dict[str, tuple[str, str]] = {
     "quickstart": ("spread.commands.quickstart", "demos, a short Sequential/ER/SPREAD comparison, a report"),
     "train": ("spread.commands.train", "learn a task stream with one method and write OUT/results.json"),
-    "record": ("spread.data.demos", "record scripted demonstrations into LIBERO-format HDF5 files"),
+    "record": ("spread.commands.record", "record scripted demonstrations into LIBERO-format HDF5 files"),
     "report": ("spread.commands.report", "tables and figures like the paper's from run folders"),
     "eval": ("spread.commands.eval", "evaluate a saved policy on any benchmark and write OUT/eval.json"),
     "sweep": ("spread.commands.sweep", "a grid of runs (benchmarks x methods x seeds), on Ray or in turn"),
