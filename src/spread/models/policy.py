@@ -19,6 +19,7 @@ from torch import distributions as D
 from torch import nn
 
 from spread.models.gmm import Generators, GMMHead, mlp, sample_gmm
+from spread.models.policy_folder import load_folder, save_pretrained
 from spread.models.resnet import FiLMResNetEncoder
 
 MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
@@ -227,6 +228,8 @@ def step_causal_mask(num_steps: int, tokens_per_step: int, device: torch.device)
 class ResNetTPolicy(nn.Module):
     """The ResNet-T GMM policy. ``policy(batch) -> PolicyOutput``; ``policy.act(batch) -> (N, A)``."""
 
+    config_class = PolicyConfig  # what a saved folder's "policy" section is read into
+
     def __init__(self, config: PolicyConfig):
         super().__init__()
         self.config = config
@@ -383,21 +386,17 @@ class ResNetTPolicy(nn.Module):
         finally:
             self.train(was_training)
 
-    # -- a folder that stands alone (spread.models.pretrained, which imports this module) ------
+    # -- a folder that stands alone (spread.models.policy_folder) ------------------------------
     def save_pretrained(self, folder, **kwargs):
         """config.json, model.safetensors and a README.md model card in ``folder``; the keyword
-        arguments (benchmark, tasks, task_embeddings, ...) are ``pretrained.save_pretrained``'s."""
-        from spread.models.pretrained import save_pretrained
-
+        arguments (benchmark, tasks, task_embeddings, ...) are ``policy_folder.save_pretrained``'s."""
         return save_pretrained(self, folder, **kwargs)
 
     @classmethod
     def from_pretrained(cls, source, device="cpu", revision: str | None = None) -> ResNetTPolicy:
         """The policy of a ``save_pretrained`` folder or Hugging Face Hub id, in eval mode (with its
         task embeddings: ``PretrainedPolicy.from_pretrained``)."""
-        from spread.models.pretrained import PretrainedPolicy
-
-        return PretrainedPolicy.from_pretrained(source, device, revision).policy
+        return load_folder(source, cls, device, revision)[1]
 
 
 def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5, teacher: bool = False) -> float:

@@ -34,7 +34,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 from spread.files import atomic_write_bytes, atomic_write_json, make_dir, sha256_file
-from spread.models.pretrained import weights_bytes
+from spread.models.policy_folder import weights_bytes
 
 _TREE_KEY = "spread_tree"
 CHECKSUMS = "checksums.json"
