@@ -353,15 +353,11 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
     from pathlib import Path
 
     import spread.algos
-    from spread.algos.base import method_names
+    from spread.algos.base import _NOT_METHODS, method_names
     from spread.training import config
 
-    files = {p.stem for p in Path(spread.algos.__path__[0]).glob("*.py")} - {
-        "__init__",
-        "base",
-        "parts",
-        "settings",
-    }
+    files = {p.stem for p in Path(spread.algos.__path__[0]).glob("*.py")} - {"__init__", *_NOT_METHODS}
+    assert _NOT_METHODS <= {p.stem for p in Path(spread.algos.__path__[0]).glob("*.py")}  # no stale name
     assert set(method_names()) == files
     assert set(config.algo_names()) == files
     with pytest.raises(config.ConfigError, match="algo.name"):

@@ -275,7 +275,7 @@ def build_method(cfg: AlgoSettings) -> Method:
 
 
 # modules of this package that hold building blocks, not methods
-_NOT_METHODS = frozenset({"base", "parts", "settings"})
+_NOT_METHODS = frozenset({"base", "parts", "settings", "skill_hierarchy"})  # the library a method is made of
 
 
 def _import_builtin_methods() -> None:
