@@ -111,7 +111,7 @@ def _require(data: dict, key: str, path: Path, kind: type | tuple[type, ...]):
     return value
 
 
-def _is_index(value) -> bool:
+def is_index(value) -> bool:
     """A non-negative integer (a task index or count), not a boolean."""
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
@@ -150,7 +150,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
         raise ResultsError(path, "status", f"expected one of {STATUSES}, got {status!r}")
     protocol_raw = _require(data, "protocol", path, dict)
     n_pretrain = protocol_raw.get("n_pretrain", 0) or 0
-    if not _is_index(n_pretrain):
+    if not is_index(n_pretrain):
         raise ResultsError(path, "protocol.n_pretrain", f"expected a task count, got {n_pretrain!r}")
     protocol = Protocol(name=_require(protocol_raw, "name", path, str), n_pretrain=n_pretrain)
     task_order = _require(data, "task_order", path, list)
@@ -158,7 +158,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     if n_tasks == 0:
         raise ResultsError(path, "task_order", "empty task stream")
     for k, task in enumerate(task_order):
-        if not _is_index(task):
+        if not is_index(task):
             raise ResultsError(path, f"task_order[{k}]", f"expected a task index, got {task!r}")
     tasks = _require(data, "tasks", path, list)
     if len(tasks) != n_tasks:
@@ -167,7 +167,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     for k, task in enumerate(tasks):
         if not isinstance(task, dict):
             raise ResultsError(path, f"tasks[{k}]", f"expected an object, got {task!r}")
-        if "index" in task and not _is_index(task["index"]):
+        if "index" in task and not is_index(task["index"]):
             raise ResultsError(path, f"tasks[{k}].index", f"expected a task index, got {task['index']!r}")
         for text in ("name", "language"):
             if text in task and not isinstance(task[text], str):
@@ -207,7 +207,7 @@ def parse_results(data: Any, path: Path | str) -> RunResult:
     if not isinstance(curve_epochs, list) or len(curve_epochs) > n_tasks:
         raise ResultsError(path, "curve_epochs", f"expected a list of at most {n_tasks} lists of epochs")
     for k, epochs in enumerate(curve_epochs):
-        if not isinstance(epochs, list) or not all(_is_index(e) for e in epochs):
+        if not isinstance(epochs, list) or not all(is_index(e) for e in epochs):
             raise ResultsError(path, f"curve_epochs[{k}]", f"expected a list of epochs, got {epochs!r}")
     first_stage = data.get("first_stage") or {}
     if not isinstance(first_stage, dict) or not all(isinstance(v, str) for v in first_stage.values()):

@@ -31,6 +31,7 @@ from spread.evaluation.records import (
     same_evaluation,
     write_eval,
 )
+from spread.results import is_index
 
 # derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
 OTHER_TASK_STREAM = 3
@@ -175,10 +176,6 @@ def locate_policy(path: Path) -> SavedPolicy:
     return SavedPolicy(stage_policy_dir(path, stages[-1]), path, stages[-1])
 
 
-def _is_index(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
 def _read_results(run_dir: Path) -> dict:
     path = run_dir / "results.json"
     try:
@@ -192,10 +189,10 @@ def _read_results(run_dir: Path) -> dict:
     if missing:
         raise EvalError(f"{path} lacks {missing}: not a run's results.json")
     order, stages = results["task_order"], results["stages"]
-    if not isinstance(order, list) or not all(map(_is_index, order)):
+    if not isinstance(order, list) or not all(map(is_index, order)):
         raise EvalError(f"{path}: task_order must be a list of task indices, got {order!r}")
     if not isinstance(stages, list) or not all(
-        isinstance(stage, list) and all(_is_index(p) and p < len(order) for p in stage) for stage in stages
+        isinstance(stage, list) and all(is_index(p) and p < len(order) for p in stage) for stage in stages
     ):
         raise EvalError(f"{path}: stages must be lists of positions in task_order, got {stages!r}")
     if not isinstance(results["success_matrix"], list):

@@ -17,6 +17,7 @@ from typing import Any
 
 from spread.files import atomic_write_json
 from spread.integrity import CHANGED, digest_matches, signed
+from spread.results import is_index
 
 EVAL_FILE = "eval.json"
 EVAL_SCHEMA_VERSION = 1
@@ -67,10 +68,6 @@ class EvalRecord:
         return self.data.get("success_rate")
 
 
-def _index(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
 def check_eval(data: Any, path: Path | str) -> EvalRecord:
     """Validate a decoded eval.json (what the writer and every reader rely on)."""
 
@@ -85,7 +82,7 @@ def check_eval(data: Any, path: Path | str) -> EvalRecord:
         bad(f"schema_version: this version reads {EVAL_SCHEMA_VERSION}, got {data.get('schema_version')!r}")
     if data.get("status") not in STATUSES:
         bad(f"status: expected one of {STATUSES}, got {data.get('status')!r}")
-    if not _index(data.get("stage")):
+    if not is_index(data.get("stage")):
         bad(f"stage: expected a stage index, got {data.get('stage')!r}")
     if not isinstance(data.get("benchmark"), str):
         bad(f"benchmark: expected a name, got {data.get('benchmark')!r}")
@@ -93,7 +90,7 @@ def check_eval(data: Any, path: Path | str) -> EvalRecord:
     if not isinstance(tasks, list):
         bad(f"tasks: expected a list, got {type(tasks).__name__}")
     for k, task in enumerate(tasks):
-        if not isinstance(task, dict) or not _index(task.get("index")):
+        if not isinstance(task, dict) or not is_index(task.get("index")):
             bad(f"tasks[{k}]: expected an object with a task index")
         successes = task.get("successes")
         if not isinstance(successes, list) or not all(isinstance(s, bool) for s in successes):
