@@ -243,8 +243,11 @@ def test_videos_of_a_success_and_a_failure(trained, tmp_path, monkeypatch):
         {"outcome": "success", "init_state": 0, "file": "videos/task0_success_init0.mp4"},
         {"outcome": "failure", "init_state": 1, "file": "videos/task0_failure_init1.mp4"},
     ]
+    import imageio.v2 as imageio
+
     for film in entry["videos"]:
-        assert (out / film["file"]).stat().st_size > 0
+        with imageio.get_reader(out / film["file"]) as reader:
+            assert reader.get_data(0).shape == (128, 128, 3)  # films are watchable whatever the policy saw
 
 
 def test_worker_processes_give_the_in_process_episodes(trained, spy, tmp_path):

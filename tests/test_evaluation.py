@@ -492,6 +492,37 @@ def test_tabletop_in_process_and_workers_give_identical_episodes(pool):
     assert not np.array_equal(local.videos[0][0], local.videos[1][0])  # different init states
 
 
+def test_tabletop_films_at_the_video_size_and_the_policy_sees_the_same(pool):
+    """Films render the agentview camera at video_size (a size a person can watch); the policy's
+    observations, and so the episodes, are those of an unfilmed evaluation."""
+    pytest.importorskip("spread.benchmarks.tabletop")
+    from spread.benchmarks import get_benchmark
+
+    seen = {}
+
+    def recording(name):
+        def policy(obs_batch):
+            seen.setdefault(name, []).append({k: v for k, v in obs_batch.items() if k != "video_rgb"})
+            return smooth_policy(obs_batch)
+
+        return policy
+
+    bench = get_benchmark("tabletop_goal")
+    kwargs = dict(init_state_ids=[1], image_size=32, max_steps=6)
+    plain = evaluate(recording("plain"), bench, 0, n_workers=0, **kwargs)
+    filmed = evaluate(
+        recording("filmed"), bench, 0, n_workers=1, pool=pool, video_episodes=[0], video_size=128, **kwargs
+    )
+    assert filmed.videos[0].shape == (7, 128, 128, 3) and filmed.lengths == plain.lengths
+    for a, b in zip(seen["plain"], seen["filmed"], strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    # what the film shows is the policy's agentview, at 4x the resolution
+    small = filmed.videos[0][0].reshape(32, 4, 32, 4, 3).mean(axis=(1, 3))
+    assert np.abs(small - seen["plain"][0]["agentview_rgb"][0]).mean() < 20
+
+
 class CountingBench(ToyBench):
     builds = 0
 

@@ -44,12 +44,18 @@ def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, caps
     assert any(line.startswith(f"  spread eval {folders[-1]} --episodes 2 --videos --out ") for line in lines)
     assert (out / "report" / "figures" / f"success_matrix_{DEMO_BENCHMARK}.png").is_file()
 
-    # rollout videos of each method's final policy, one per task
-    assert main(["report", str(out / "runs"), "--out", str(out / "videos_report"), "--videos"]) == 0
+    # rollout videos of each method's final policy, one per task, at a size a person can watch
+    import imageio.v2 as imageio
+
+    videos_dir = out / "report" / "videos"
+    assert any(
+        line.startswith("rollout videos of the final policies") and str(videos_dir) in line for line in lines
+    )
     for algo in DEMO_ALGOS:
-        videos = sorted((out / "videos_report" / "videos" / DEMO_BENCHMARK / algo).glob("task*.mp4"))
+        videos = sorted((videos_dir / DEMO_BENCHMARK / algo).glob("task*.mp4"))
         assert [v.name.split("_")[0] for v in videos] == ["task1", "task2"]
-        assert all(v.stat().st_size > 0 for v in videos)
+        with imageio.get_reader(videos[0]) as reader:
+            assert reader.get_data(0).shape == (128, 128, 3)
     capsys.readouterr()
 
     stamps = {p: p.stat().st_mtime_ns for p in demo_files}

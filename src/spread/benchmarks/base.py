@@ -61,6 +61,11 @@ class Benchmark(ABC):
     def init_states(self, k: int) -> np.ndarray:
         """The fixed evaluation initial states of task ``k``, shape (n_init, state_dim)."""
 
+    def video_env_kwargs(self, size: int) -> dict:
+        """``make_env`` arguments that add a ``video_rgb`` observation of ``size`` px for films; {}
+        where the benchmark films what the policy sees."""
+        return {}
+
     def task_orders(self) -> list[list[int]]:
         """Permutations of the task indices a study may use (LIBERO has 21); default: identity."""
         return [list(range(self.n_tasks))]

@@ -338,6 +338,7 @@ def _film(runner, bench, task: int, result, seed: int, settings: dict, folder: P
     """Replay one success and one failure with their frames (the same episodes: per-episode seeds)."""
     from spread.evaluation import save_video
     from spread.evaluation.policy_runner import evaluate_seeded
+    from spread.evaluation.video import VIDEO_SIZE
 
     picks = []
     for wanted in (True, False):
@@ -349,8 +350,9 @@ def _film(runner, bench, task: int, result, seed: int, settings: dict, folder: P
     ids = [init_id for _, init_id in picks]
     workers = min(settings["n_workers"], len(ids))
     replay = evaluate_seeded(
-        runner, bench, task, ids, seed, **{**settings, "n_workers": workers}, video_episodes=range(len(ids))
-    )
+        runner, bench, task, ids, seed, **{**settings, "n_workers": workers},
+        video_episodes=range(len(ids)), video_size=VIDEO_SIZE,
+    )  # fmt: skip
     films = []
     for episode, (wanted, init_id) in enumerate(picks):
         outcome = "success" if replay.successes[episode] else "failure"

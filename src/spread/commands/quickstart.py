@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if not finished:
         print("spread quickstart: every run failed; see the errors above", file=sys.stderr)
         return 1
-    report = build_report(finished, out / "report")
+    report = build_report(finished, out / "report", videos=True)
     print()
     print(report.text_tables())
     print(
@@ -127,20 +127,25 @@ def run(args: argparse.Namespace) -> int:
         "forgotten (lower is better). AUC: both together (higher is better)."
     )
     print(f"full report (tables, figures): {report.index}")
-    print(closing_lines(finished, args.benchmark))
+    print(closing_lines(finished, out / "report" / "videos"))
     print(f"spread quickstart: done in {(time.perf_counter() - start) / 60:.1f} min")
     return 1 if result.failed else 0
 
 
-def closing_lines(run_dirs: list[Path], benchmark: str) -> str:
-    """Where the final policies are, and the commands that evaluate and film them."""
-    lines = ["final policies (each folder stands alone: copy it anywhere, `spread eval` runs it):"]
+def closing_lines(run_dirs: list[Path], videos: Path) -> str:
+    """Where the final policies and their films are, and the commands that evaluate and film them."""
+    from spread.evaluation.video import VIDEO_SIZE
+
+    lines = [
+        f"rollout videos of the final policies on every task ({VIDEO_SIZE} px mp4): {videos}",
+        "final policies (each folder stands alone: copy it anywhere, `spread eval` runs it):",
+    ]
     lines += [f"  {run_dir / 'policy'}" for run_dir in run_dirs]
     last = run_dirs[-1]
     lines += [
         "evaluate one on held-out init states:",
         f"  spread eval {last / 'policy'} --init-states heldout",
-        "watch it (mp4 videos of a success and a failure per task, 128 px):",
+        f"film it (mp4 videos of a success and a failure per task, {VIDEO_SIZE} px):",
         f"  spread eval {last / 'policy'} --episodes 2 --videos --out {last / 'eval' / 'watch'}",
     ]
     return "\n".join(lines)

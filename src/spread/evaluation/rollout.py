@@ -361,6 +361,7 @@ def evaluate(
     n_episodes: int = 20,
     seed: int = 0,
     video_episodes: Iterable[int] = (),
+    video_size: int | None = None,
     env_kwargs: Mapping | None = None,
     pool: EnvPool | None = None,
 ) -> EvalResult:
@@ -373,14 +374,19 @@ def evaluate(
     per-episode histories. If it has a ``reset()`` method, that is called first.
     ``init_state_ids`` defaults to the first
     ``n_episodes`` evaluation init states (LIBERO: 20); ``max_steps`` / ``settle_steps`` default to
-    the benchmark's. ``video_episodes`` lists episodes whose agentview frames to return (upright).
+    the benchmark's. ``video_episodes`` lists episodes whose agentview frames to return (upright),
+    rendered at ``video_size`` px where the benchmark can (``bench.video_env_kwargs``), else at
+    ``image_size``; the policy's observations are the same either way.
     """
     started = time.perf_counter()
     task = bench.task(task_index)
     init_ids, max_steps, settle_steps = _episode_plan(
         bench, task_index, init_state_ids, n_episodes, max_steps, settle_steps, n_workers
     )
+    video_episodes = list(video_episodes)
     env_kwargs = dict(env_kwargs or {})
+    if video_episodes and video_size is not None:
+        env_kwargs.update(bench.video_env_kwargs(video_size))
 
     def where(episode: int | None) -> str:
         text = f"{bench.name} task {task_index} ({task.name})"
@@ -472,7 +478,11 @@ class _Episodes:
         }
 
     def record_frame(self, episode: int, obs: dict) -> None:
-        if episode in self.videos and "agentview_rgb" in obs:
+        if episode not in self.videos:
+            return
+        if "video_rgb" in obs:  # the film camera (always upright)
+            self.videos[episode].append(np.asarray(obs["video_rgb"]))
+        elif "agentview_rgb" in obs:
             frame = np.asarray(obs["agentview_rgb"])
             self.videos[episode].append(frame[::-1].copy() if self.flip else frame)
 

@@ -7,6 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+# films render the agentview camera at this size whatever the policy sees (32 px in `quick`)
+VIDEO_SIZE = 128
+
 
 def save_video(frames: np.ndarray, path: str | os.PathLike, fps: int = 20) -> Path:
     """Write (T, H, W, 3) uint8 frames as an mp4 (or gif, by the suffix) and return the path."""

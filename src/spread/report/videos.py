@@ -21,6 +21,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.benchmarks import get_benchmark
     from spread.evaluation import PolicyRunner, save_video
     from spread.evaluation.policy_runner import evaluate_seeded
+    from spread.evaluation.video import VIDEO_SIZE
     from spread.models.text import task_embeddings
     from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
     from spread.training.config import load_run_config
@@ -52,7 +53,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
             runner = PolicyRunner(policy, embeddings[position], cfg.data.seq_len, seed=seed)
             result = evaluate_seeded(
                 runner, bench, task_index, [0], seed, n_workers=0, image_size=cfg.data.image_size,
-                max_steps=cfg.eval.max_steps or None, video_episodes=[0],
+                max_steps=cfg.eval.max_steps or None, video_episodes=[0], video_size=VIDEO_SIZE,
             )  # fmt: skip
             outcome = "success" if result.successes[0] else "failure"
             save_video(result.videos[0], folder / f"task{position + 1}_{outcome}.mp4", fps=fps)

@@ -313,6 +313,7 @@ class Trainer:
     ):
         """``evaluate_task``'s ``EvalResult``, with the frames of ``video_episodes``."""
         from spread.evaluation.policy_runner import PolicyRunner, evaluate_seeded
+        from spread.evaluation.video import VIDEO_SIZE
 
         cfg = self.cfg
         task = self.task_order[position]
@@ -330,6 +331,7 @@ class Trainer:
             image_size=cfg.data.image_size,
             max_steps=cfg.eval.max_steps or None,
             video_episodes=video_episodes,
+            video_size=VIDEO_SIZE,
         )
         self.results["timings"]["eval_s"] += time.perf_counter() - started
         if cfg.log.progress:  # evaluations take minutes on a CPU: say what just happened

@@ -89,6 +89,9 @@ class TabletopBenchmark(Benchmark):
         return self._draw(k, "demo", int(i))
 
     # ------------------------------------------------------------------ envs and experts
+    def video_env_kwargs(self, size: int) -> dict:
+        return {"video_size": int(size)}
+
     def make_env(self, k: int, image_size: int = 128, **kwargs):
         from functools import partial
 

@@ -65,6 +65,20 @@ def _track_renderer(env) -> None:
     _LIVE_ENVS.add(env)
 
 
+def _close_renderer(renderer) -> None:
+    try:
+        renderer.close()
+    except Exception:  # noqa: BLE001
+        # The EGL display was terminated first (e.g. by another library's exit hook in the same
+        # process, as robosuite's); the context died with it. Disarm the renderer's and the
+        # context's finalisers so they do not raise the same error again at teardown.
+        context = getattr(renderer, "_gl_context", None)
+        if context is not None:
+            context._context = None
+        renderer._gl_context = None
+        renderer._mjr_context = None
+
+
 def _quat_yaw(q: np.ndarray) -> float:
     w, x, y, z = q
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
@@ -87,18 +101,25 @@ class TabletopEnv(gym.Env):
         max_steps: int = 250,
         demo_state_fn=None,
         render_mode: str | None = "rgb_array",
+        video_size: int | None = None,
     ):
-        if not isinstance(image_size, int | np.integer) or not 8 <= image_size <= 1024:
-            raise ValueError(f"image_size must be an integer in [8, 1024]; got {image_size!r}")
+        for name, size in (("image_size", image_size), ("video_size", video_size)):
+            if size is not None and (not isinstance(size, int | np.integer) or not 8 <= size <= 1024):
+                raise ValueError(f"{name} must be an integer in [8, 1024]; got {size!r}")
         self.task = task
         self.image_size = int(image_size)
+        # a third view for films only: the agentview camera at a size a person can watch, whatever
+        # size the policy sees (observation key "video_rgb")
+        self.video_size = None if video_size is None else int(video_size)
         self.max_steps = int(max_steps)
         self.render_mode = render_mode
         self._init_states = np.asarray(init_states, dtype=np.float64)
         self._demo_state_fn = demo_state_fn
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task.scene, self.image_size))
+        buffer = max(self.image_size, self.video_size or 0)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task.scene, buffer))
         self.data = mujoco.MjData(self.model)
         self._renderer = None
+        self._video_renderer = None
         self._steps = 0
         self._index_model()
         s = self.image_size
@@ -113,6 +134,9 @@ class TabletopEnv(gym.Env):
                 "ee_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
             }
         )
+        if self.video_size is not None:
+            v = self.video_size
+            self.observation_space["video_rgb"] = gym.spaces.Box(0, 255, (v, v, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
 
     # ------------------------------------------------------------------ model bookkeeping
@@ -284,13 +308,16 @@ class TabletopEnv(gym.Env):
     # ------------------------------------------------------------------ observation / rendering
     def _observation(self) -> dict:
         agent, wrist = self.render_cameras()
-        return {
+        obs = {
             "agentview_rgb": agent,
             "eye_in_hand_rgb": wrist,
             "joint_states": self.normalized_joints().astype(np.float32),
             "gripper_states": (self.finger_pos / FINGER_OPEN).astype(np.float32),
             "ee_pos": self.ee_pos.astype(np.float32),
         }
+        if self.video_size is not None:
+            obs["video_rgb"] = self.render_video_frame()
+        return obs
 
     def normalized_joints(self) -> np.ndarray:
         """Arm joint positions mapped from their limits to [-1, 1].
@@ -332,26 +359,26 @@ class TabletopEnv(gym.Env):
             frames.append(r.render().copy())
         return frames[0], frames[1]
 
+    def render_video_frame(self) -> np.ndarray:
+        """The agentview camera at ``video_size``, upright, uint8 (V, V, 3)."""
+        self._ensure_renderer()  # the scene options
+        if self._video_renderer is None:
+            self._video_renderer = mujoco.Renderer(self.model, self.video_size, self.video_size)
+        r = self._video_renderer
+        r.update_scene(self.data, camera="agentview", scene_option=self._scene_options["agentview"])
+        return r.render().copy()
+
     def render(self):
         r = self._ensure_renderer()
         r.update_scene(self.data, camera="agentview", scene_option=self._scene_options["agentview"])
         return r.render().copy()
 
     def close(self):
-        renderer, self._renderer = self._renderer, None
-        if renderer is None:
-            return
-        try:
-            renderer.close()
-        except Exception:  # noqa: BLE001
-            # The EGL display was terminated first (e.g. by another library's exit hook in the same
-            # process, as robosuite's); the context died with it. Disarm the renderer's and the
-            # context's finalisers so they do not raise the same error again at teardown.
-            context = getattr(renderer, "_gl_context", None)
-            if context is not None:
-                context._context = None
-            renderer._gl_context = None
-            renderer._mjr_context = None
+        renderers = (self._renderer, getattr(self, "_video_renderer", None))
+        self._renderer = self._video_renderer = None
+        for renderer in renderers:
+            if renderer is not None:
+                _close_renderer(renderer)
 
     def __del__(self):
         try:
@@ -368,6 +395,7 @@ class TabletopEnv(gym.Env):
             "max_steps": self.max_steps,
             "demo_state_fn": self._demo_state_fn,
             "render_mode": self.render_mode,
+            "video_size": self.video_size,
             "sim_state": self.get_state(),
         }
 
