@@ -364,11 +364,13 @@ def test_every_module_of_the_algos_package_is_a_registered_method():
         config.validate(config.make_preset("smoke", "tabletop_object", "no_such_method"))
 
 
-def test_only_packnet_and_the_skill_methods_adapt_the_policy_at_evaluation():
-    """Tools that evaluate a saved policy (report videos, probe_policy) refuse such a method; BUDS and
-    LOTUS act through their hierarchical policy, not the saved flat one."""
+def test_only_packnet_adapts_the_policy_at_evaluation():
+    """Tools that evaluate a saved policy (spread eval, report videos, probe_policy) refuse such a
+    method; BUDS and LOTUS act through one hierarchical policy for every task, which is what they save."""
     adapting = {name for name in method_names() if build_method(AlgoConfig(name=name)).adapts_policy_per_task}
-    assert adapting == {"packnet", "lotus", "buds"}
+    assert adapting == {"packnet"}
+    acting = {name for name in method_names() if not build_method(AlgoConfig(name=name)).trains_policy}
+    assert acting == {"lotus", "buds"}
 
 
 def test_feature_reduction_mean_divides_eq2_by_every_element():

@@ -12,7 +12,13 @@ A ``Part`` implements any of a handful of hooks (each a no-op by default):
   ``post_task_epochs(ctx)``           epochs of a second phase the loop then trains, with a fresh
                                       optimizer and its own model selection (PackNet: finetune
                                       the weights left after pruning); 0 = none
-  ``eval_policy(policy, stage, ctx)`` the policy that serves a task learned in ``stage``
+  ``acting_policy(policy, ctx)``      the model the method acts with, the same for every task:
+                                      the trainer's ``policy``, or one a part trains in its place
+                                      (BUDS' and LOTUS's hierarchical policy); what evaluation
+                                      starts from and what the trainer saves after each stage
+                                      (``policies/stage_<k>``) and as ``RUN/policy``
+  ``eval_policy(policy, stage, ctx)`` the policy that serves a task learned in ``stage``, made from
+                                      the acting one (PackNet: its weight mask for that task)
   ``state_dict()`` / ``load_state_dict(state, ctx)``   what a resumed run needs
 
 A ``Method`` is a name plus a list of parts; the loop adds the behaviour-cloning term ``bc``.
@@ -104,6 +110,10 @@ class Part:
     def post_task_epochs(self, ctx: TrainContext) -> int:
         return 0
 
+    def acting_policy(self, policy: torch.nn.Module, ctx: TrainContext) -> torch.nn.Module:
+        """The model the method acts with given the trainer's ``policy`` (a saved policy folder's)."""
+        return policy
+
     def eval_policy(self, policy: torch.nn.Module, stage: int, ctx: TrainContext) -> torch.nn.Module:
         return policy
 
@@ -124,8 +134,9 @@ class Method:
     def adapts_policy_per_task(self) -> bool:
         """Whether a part changes the policy per task at evaluation (PackNet's weight masks).
 
-        Then the policy saved after a stage is not what each task was evaluated with, and tools
-        that evaluate saved policies (report videos, ``experiments/probe_policy.py``) refuse it.
+        Then the policy saved after a stage (``acting_policy``) is not what each task was evaluated
+        with, and tools that evaluate saved policies (`spread eval`, report videos,
+        ``experiments/probe_policy.py``) refuse it.
         """
         return any(type(p).eval_policy is not Part.eval_policy for p in self.parts)
 
@@ -182,6 +193,11 @@ class Method:
 
     def post_task_epochs(self, ctx: TrainContext) -> int:
         return sum(part.post_task_epochs(ctx) for part in self.parts)
+
+    def acting_policy(self, policy: torch.nn.Module, ctx: TrainContext) -> torch.nn.Module:
+        for part in self.parts:
+            policy = part.acting_policy(policy, ctx)
+        return policy
 
     def eval_policy(self, policy: torch.nn.Module, stage: int, ctx: TrainContext) -> torch.nn.Module:
         for part in self.parts:

@@ -11,12 +11,13 @@ Per stage, in the trainer's hooks (docs/training.md, "BUDS and LOTUS"):
                replayed demonstrations)
   loss_terms   ``lotus/skill_id``, ``lotus/subgoal``, ``lotus/kl``; ``after_step`` steps the
                meta-controller's own AdamW
-  eval_policy  every evaluation acts through the hierarchical policy
+  acting_policy  the hierarchical policy (the skills and the meta-controller): every evaluation
+               acts through it, and it is what the trainer saves after each stage and as RUN/policy
   selected_state  the meta-controller's weights, which the trainer's model selection keeps with
                each candidate epoch and restores for the epoch it selects
 
 ``trains_policy = False``: the trainer takes no behaviour-cloning step on its flat ResNet-T (which
-stays as built and is never evaluated); the meta-controller is the model its epochs train.
+stays as built and is never evaluated nor saved); the meta-controller is the model its epochs train.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from spread.algos.base import Part, TrainContext
 from spread.data.augment import Augmenter
 from spread.skills.clustering import Segment, SkillLibrary, cluster_segments
 from spread.skills.features import demo_frames, get_step_features
-from spread.skills.policies import HierarchicalPolicy, MetaController, SubskillPolicy
+from spread.skills.policies import HierarchicalConfig, HierarchicalPolicy, MetaController, SubskillPolicy
 from spread.skills.segmentation import segment_demo
 from spread.skills.windows import TaskSegments, meta_frames, meta_window_rows, skill_windows
 
@@ -74,7 +75,7 @@ class SkillHierarchy(Part):
         self.library = SkillLibrary()
         self.learnt: list[TaskSegments] = []  # every finished task with all its demos' segments
         self.stage_tasks: list[TaskSegments] = []
-        self.skills = nn.ModuleList()
+        self.skills = nn.ModuleList()  # the policy's, once built
         self.meta: MetaController | None = None
         self.policy: HierarchicalPolicy | None = None
         self.optimizer = None
@@ -82,9 +83,10 @@ class SkillHierarchy(Part):
 
     # -- building ---------------------------------------------------------------------------
     def _ensure_models(self, ctx: TrainContext) -> None:
-        if self.meta is None:
-            self.meta = MetaController(ctx.policy.config).to(ctx.device)
-            self.policy = HierarchicalPolicy(self.skills, self.meta, self.cfg.meta_every)
+        if self.meta is None:  # no skill yet: each is added as the library discovers it
+            config = HierarchicalConfig(ctx.policy.config, meta_every=self.cfg.meta_every)
+            self.policy = HierarchicalPolicy(config).to(ctx.device)
+            self.meta, self.skills = self.policy.meta, self.policy.skills
 
     def _new_skill(self, ctx: TrainContext) -> None:
         torch.manual_seed(ctx.seed * 1000 + len(self.skills))  # a skill's start depends on the seed
@@ -281,8 +283,9 @@ class SkillHierarchy(Part):
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
 
-    def eval_policy(self, policy: nn.Module, stage: int, ctx: TrainContext) -> nn.Module:
-        self.policy.reset()
+    def acting_policy(self, policy: nn.Module, ctx: TrainContext) -> nn.Module:
+        if self.policy is None:  # built by the first start_task or a loaded state, before any use
+            raise RuntimeError("the hierarchical policy is asked for before the first stage built it")
         return self.policy
 
     def selected_state(self, ctx: TrainContext) -> dict[str, torch.Tensor]:

@@ -498,6 +498,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm.auto import tqdm
 
+    from spread.algos import build_method
     from spread.evaluation import PolicyRunner, close_shared_pool
     from spread.evaluation.policy_runner import evaluate_seeded
     from spread.files import check_folder, sha256_file
@@ -521,8 +522,8 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(device_cfg)
     if saved.pretrained is not None:
         policy = saved.pretrained.policy.to(device)
-    else:
-        policy = load_policy(saved.folder, device)
+    else:  # the policy the run's method acts with (BUDS, LOTUS: their hierarchical policy)
+        policy = load_policy(saved.folder, device, build_method(cfg.algo))
     text_dim = int(embeddings[plan.tasks[0]].shape[-1])
     lock = RunLock(out)
     written = 0  # tasks in OUT/eval.json, read by what a stop by a signal says was kept

@@ -17,6 +17,11 @@ the episode's init state (``episode_seed(..., POLICY_STREAM)``) and passed to th
 ``generator=[one per row]``: a stochastic policy then takes the same actions in an episode
 whether it runs alone (``n_workers=0``) or beside 19 others, and in any order. Without ``seed``
 the policy draws from torch's global stream, which batching interleaves across episodes.
+
+A policy that keeps state through an episode (BUDS' and LOTUS's ``HierarchicalPolicy``: the skill
+its meta-controller chose) says so by an ``act`` that takes ``episodes``: it is given one key per
+row, new for every episode the runner starts, and its ``reset()`` is called with the runner's. The
+trainer's evaluations and `spread eval` both drive a policy this way, so they act alike.
 """
 
 from __future__ import annotations
@@ -61,8 +66,14 @@ class PolicyRunner:
         self.obs_keys = tuple(obs_keys)
         self._histories: dict[int, deque] = {}
         self._generators: dict[int, torch.Generator] = {}
+        self._episode_keys: dict[int, object] = {}
         # queue per-step tokens instead of re-encoding every frame of every window
         self.caches_tokens = hasattr(policy, "encode_tokens") and hasattr(policy, "act_from_tokens")
+        self.tracks_episodes = (
+            not self.caches_tokens
+            and hasattr(policy, "act")
+            and "episodes" in inspect.signature(policy.act).parameters
+        )
         self.seed = seed
         if seed is not None:
             act = policy.act_from_tokens if self.caches_tokens else policy.act
@@ -76,6 +87,9 @@ class PolicyRunner:
         """Forget all episodes (``evaluate`` calls this before its first step)."""
         self._histories.clear()
         self._generators.clear()
+        self._episode_keys.clear()
+        if self.tracks_episodes:
+            self.policy.reset()
 
     def __call__(self, obs_batch: dict) -> np.ndarray:
         missing = [key for key in self.obs_keys if key not in obs_batch]
@@ -99,6 +113,7 @@ class PolicyRunner:
                 for row, episode in enumerate(episodes):
                     if episode not in self._histories or (steps is not None and int(steps[row]) == 0):
                         self._histories[episode] = deque(maxlen=self.seq_len)
+                        self._episode_keys[episode] = object()  # another episode's state never carries over
                         if self.seed is not None:
                             stream = episode_seed(self.seed, init_states[row], POLICY_STREAM)
                             self._generators[episode] = torch.Generator().manual_seed(stream)
@@ -107,6 +122,7 @@ class PolicyRunner:
                 for episode in set(self._histories) - set(episodes):
                     del self._histories[episode]
                     self._generators.pop(episode, None)
+                    self._episode_keys.pop(episode, None)
                 actions = torch.empty(n, ACTION_DIM)
                 by_length: dict[int, list[int]] = {}
                 for row, episode in enumerate(episodes):
@@ -116,6 +132,8 @@ class PolicyRunner:
                     draws = {}
                     if self.seed is not None:
                         draws["generator"] = [self._generators[episodes[row]] for row in rows]
+                    if self.tracks_episodes:
+                        draws["episodes"] = [self._episode_keys[episodes[row]] for row in rows]
                     if self.caches_tokens:
                         tokens = {
                             name: torch.stack([torch.cat([step[name] for step in w]) for w in windows])

@@ -19,7 +19,7 @@ from torch import distributions as D
 from torch import nn
 
 from spread.models.gmm import Generators, GMMHead, mlp, sample_gmm
-from spread.models.policy_folder import load_folder, save_pretrained
+from spread.models.policy_folder import StandAlonePolicy
 from spread.models.resnet import FiLMResNetEncoder
 
 MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
@@ -225,8 +225,9 @@ def step_causal_mask(num_steps: int, tokens_per_step: int, device: torch.device)
     return step[None, :] <= step[:, None]
 
 
-class ResNetTPolicy(nn.Module):
-    """The ResNet-T GMM policy. ``policy(batch) -> PolicyOutput``; ``policy.act(batch) -> (N, A)``."""
+class ResNetTPolicy(StandAlonePolicy, nn.Module):
+    """The ResNet-T GMM policy. ``policy(batch) -> PolicyOutput``; ``policy.act(batch) -> (N, A)``;
+    ``save_pretrained`` / ``from_pretrained``: a folder that stands alone (spread.models.policy_folder)."""
 
     config_class = PolicyConfig  # what a saved folder's "policy" section is read into
 
@@ -385,18 +386,6 @@ class ResNetTPolicy(nn.Module):
             return self.act_from_tokens(self.encode_tokens(batch), generator)
         finally:
             self.train(was_training)
-
-    # -- a folder that stands alone (spread.models.policy_folder) ------------------------------
-    def save_pretrained(self, folder, **kwargs):
-        """config.json, model.safetensors and a README.md model card in ``folder``; the keyword
-        arguments (benchmark, tasks, task_embeddings, ...) are ``policy_folder.save_pretrained``'s."""
-        return save_pretrained(self, folder, **kwargs)
-
-    @classmethod
-    def from_pretrained(cls, source, device="cpu", revision: str | None = None) -> ResNetTPolicy:
-        """The policy of a ``save_pretrained`` folder or Hugging Face Hub id, in eval mode (with its
-        task embeddings: ``PretrainedPolicy.from_pretrained``)."""
-        return load_folder(source, cls, device, revision)[1]
 
 
 def time_train_step(config: PolicyConfig, batch_size: int, repeats: int = 5, teacher: bool = False) -> float:

@@ -11,7 +11,9 @@ and clip need weights from a hub) and is fed exactly what training fed: under
 ``policy.text_norm=suite`` a task's embedding depends on every instruction of the suite.
 
 This module writes and reads the folder and knows no model class (the policy's own
-``save_pretrained`` / ``from_pretrained`` and ``pretrained.PretrainedPolicy`` build on it). A
+``save_pretrained`` / ``from_pretrained``, from ``StandAlonePolicy``, and
+``pretrained.PretrainedPolicy`` build on it): config.json's ``policy_class`` names the model class
+and its ``policy`` section is that class's ``config_class``, whose ``to_dict`` wrote it. A
 folder that is missing a file, or holds a config or weights that do not fit, raises
 ``PretrainedPolicyError`` with one line saying what.
 """
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,22 @@ class PretrainedPolicyError(ValueError):
 def weights_bytes(policy: torch.nn.Module) -> bytes:
     """The policy's state dict as safetensors bytes (CPU, contiguous)."""
     return safetensors_bytes({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()})
+
+
+class StandAlonePolicy:
+    """``save_pretrained`` / ``from_pretrained`` for a model class with a ``config_class`` (whose
+    ``from_dict`` rebuilds what ``config.to_dict()`` wrote) that is built from that config alone."""
+
+    def save_pretrained(self, folder, **kwargs) -> Path:
+        """config.json, model.safetensors and a README.md model card in ``folder``; the keyword
+        arguments (benchmark, tasks, task_embeddings, ...) are ``policy_folder.save_pretrained``'s."""
+        return save_pretrained(self, folder, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, source, device="cpu", revision: str | None = None):
+        """The policy of a ``save_pretrained`` folder or Hugging Face Hub id, in eval mode (with its
+        task embeddings: ``PretrainedPolicy.from_pretrained``, which takes any policy class)."""
+        return load_folder(source, cls, device, revision)[1]
 
 
 # ----------------------------------------------------------------------------------- saving
@@ -152,16 +170,24 @@ def model_card(meta: Mapping[str, Any]) -> str:
     policy = meta["policy"]
     by_index = {t["index"]: t for t in meta["tasks"]}
     order = training.get("task_order") or []
+    sizes = policy.get("base", policy)  # a hierarchical policy's ResNet-T sizes are its sub-skills'
+    shape = f"`{sizes['preset']}` size, {sizes['image_size']} px images, windows of {sizes['seq_len']} steps"
+    name, what = "ResNet-T", f"ResNet-T GMM policy ({shape})"
+    if "n_skills" in policy:
+        name = "Hierarchical"
+        what = (
+            f"hierarchical policy (BUDS / LOTUS: a meta-controller picks one of {policy['n_skills']} "
+            f"ResNet-T GMM sub-skills every {policy['meta_every']} steps; {shape})"
+        )
     lines = [
         "---",
         "library_name: spread",
         "tags: [robotics, imitation-learning, lifelong-learning, spread]",
         "---",
         "",
-        f"# {training.get('algo') or 'ResNet-T'} policy for {meta['benchmark']}",
+        f"# {training.get('algo') or name} policy for {meta['benchmark']}",
         "",
-        f"A ResNet-T GMM policy (`{policy['preset']}` size, {policy['image_size']} px images, windows of "
-        f"{policy['seq_len']} steps) made with spread (the `spread-lil` package) for its "
+        f"A {what} made with spread (the `spread-lil` package) for its "
         f"`{meta['benchmark']}` benchmark. Task embeddings: `{meta['text_encoder']}`, normalised "
         f"`{meta['text_norm']}`; those of all {len(meta['tasks'])} tasks are in config.json, so acting "
         "needs no text encoder.",
@@ -224,9 +250,8 @@ def _field(meta: Mapping, key: str, kind: type, path: Path):
     return value
 
 
-def read_config(folder: Path, config_class: type) -> tuple[dict[str, Any], Any]:
-    """config.json of a policy folder, checked for the format and the fields acting needs, and
-    the policy config it holds (``config_class.from_dict``)."""
+def read_meta(folder: Path) -> dict[str, Any]:
+    """config.json of a policy folder, checked for the format and the fields every policy has."""
     path = folder / CONFIG_FILE
     if not path.is_file():
         raise PretrainedPolicyError(
@@ -248,7 +273,14 @@ def read_config(folder: Path, config_class: type) -> tuple[dict[str, Any], Any]:
         )
     for key in ("benchmark", "text_encoder", "text_norm", "image_convention"):
         _field(meta, key, str, path)
+    if meta.get("policy_class") is not None:
+        _field(meta, "policy_class", str, path)
     _field(meta, "policy", dict, path)
+    return meta
+
+
+def policy_config(meta: Mapping[str, Any], config_class: type, path: Path) -> Any:
+    """The ``policy`` section of a read config.json as ``config_class``, its tasks checked against it."""
     try:
         config = config_class.from_dict(meta["policy"])
     except (TypeError, ValueError) as exc:
@@ -273,7 +305,7 @@ def read_config(folder: Path, config_class: type) -> tuple[dict[str, Any], Any]:
             )
     if len({task["index"] for task in tasks}) != len(tasks) or not tasks:
         raise PretrainedPolicyError(f"{path}: 'tasks' must list each task once, by distinct indices")
-    return meta, config
+    return config
 
 
 def load_weights(folder: Path, policy: torch.nn.Module) -> None:
@@ -287,6 +319,14 @@ def load_weights(folder: Path, policy: torch.nn.Module) -> None:
         state = load_file(str(path))
     except (OSError, SafetensorError) as exc:
         raise PretrainedPolicyError(f"{path}: unreadable weights ({exc})") from None
+    problems = misfit(policy, state)
+    if problems:
+        raise PretrainedPolicyError(f"{path} does not fit the policy of {CONFIG_FILE}: {problems}")
+    policy.load_state_dict(state)
+
+
+def misfit(policy: torch.nn.Module, state: Mapping[str, torch.Tensor]) -> str | None:
+    """Which tensors of ``state`` do not fit ``policy`` ("tensors 1 missing (e.g. ...)"); None if all do."""
     expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -298,17 +338,35 @@ def load_weights(folder: Path, policy: torch.nn.Module) -> None:
         problems.append(
             f"{len(shapes)} of another shape (e.g. {k} {tuple(state[k].shape)}, expected {expected[k]})"
         )
-    if problems:
-        raise PretrainedPolicyError(
-            f"{path} does not fit the policy of {CONFIG_FILE}: tensors {'; '.join(problems)}"
-        )
-    policy.load_state_dict(state)
+    return f"tensors {'; '.join(problems)}" if problems else None
 
 
-def load_folder(source: str | Path, policy_class: type, device="cpu", revision: str | None = None):
-    """(config.json as read, the policy in eval mode on ``device``) of a folder or a Hub id."""
+def load_folder(
+    source: str | Path,
+    policy_class: type | Callable[[str | None], type],
+    device="cpu",
+    revision: str | None = None,
+):
+    """(config.json as read, the policy in eval mode on ``device``) of a folder or a Hub id.
+
+    ``policy_class``: the model class, which the folder must name (or name none), or a function
+    from the class name config.json gives (None where it gives none) to the class to build.
+    """
     folder = resolve_folder(source, revision)
-    meta, config = read_config(folder, policy_class.config_class)
+    meta, path = read_meta(folder), folder / CONFIG_FILE
+    named = meta.get("policy_class")
+    if isinstance(policy_class, type):
+        if named not in (None, policy_class.__name__):
+            raise PretrainedPolicyError(
+                f"{path}: holds a {named}, not a {policy_class.__name__} "
+                "(PretrainedPolicy.from_pretrained loads a folder of any policy class)"
+            )
+    else:
+        try:
+            policy_class = policy_class(named)
+        except PretrainedPolicyError as exc:
+            raise PretrainedPolicyError(f"{path}: {exc}") from None
+    config = policy_config(meta, policy_class.config_class, path)
     with torch.random.fork_rng(devices=[]):  # the initial weights, overwritten, draw from a copy
         policy = policy_class(config)
     load_weights(folder, policy)

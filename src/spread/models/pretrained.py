@@ -3,10 +3,14 @@
 
     policy = PretrainedPolicy.from_pretrained("runs/er0/policy")  # a folder or a hub id
     act = policy.actor(task=0)                                     # observation dict -> (7,) action
+
+The policy is of the class its folder names (``POLICY_CLASSES``: the flat ResNet-T, or BUDS' and
+LOTUS's ``HierarchicalPolicy``); ``policy_class`` is what a run's stage folders are loaded with too.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +20,6 @@ import numpy as np
 import torch
 
 from spread.benchmarks.base import TaskSpec
-from spread.models.policy import PolicyConfig, ResNetTPolicy
 from spread.models.policy_folder import (
     CARD_FILE,
     CONFIG_FILE,
@@ -31,12 +34,29 @@ from spread.models.policy_folder import (
     write_folder,
 )
 
+# the model classes a saved policy may name, and the module each is imported from when named
+POLICY_CLASSES = {
+    "ResNetTPolicy": "spread.models.policy",
+    "HierarchicalPolicy": "spread.skills.policies",
+}
+DEFAULT_POLICY_CLASS = "ResNetTPolicy"  # a folder that names none: every stage folder of a flat policy
+
+
+def policy_class(name: str | None) -> type:
+    """The model class a saved policy's config names (None: ResNet-T); PretrainedPolicyError if unknown."""
+    name = DEFAULT_POLICY_CLASS if name is None else name
+    if name not in POLICY_CLASSES:
+        raise PretrainedPolicyError(
+            f"names the policy class {name!r}, which this spread does not know ({', '.join(POLICY_CLASSES)})"
+        )
+    return getattr(importlib.import_module(POLICY_CLASSES[name]), name)
+
 
 @dataclass
 class PretrainedPolicy:
     """A saved policy with what it needs to act: the per-task embeddings and the benchmark's tasks."""
 
-    policy: ResNetTPolicy
+    policy: torch.nn.Module  # a ResNetTPolicy or a HierarchicalPolicy (POLICY_CLASSES)
     benchmark: str
     tasks: list[TaskSpec]
     task_embeddings: torch.Tensor  # (len(tasks), text_dim), row i for tasks[i]
@@ -50,7 +70,7 @@ class PretrainedPolicy:
         cls, source: str | Path, device: str | torch.device = "cpu", revision: str | None = None
     ) -> PretrainedPolicy:
         """Load a policy folder, or a Hugging Face Hub id (``revision``: a branch, tag or commit)."""
-        meta, policy = load_folder(source, ResNetTPolicy, device, revision)
+        meta, policy = load_folder(source, policy_class, device, revision)
         tasks = [TaskSpec(t["index"], t["name"], t["language"]) for t in meta["tasks"]]
         embeddings = torch.tensor([t["embedding"] for t in meta["tasks"]], dtype=torch.float32)
         return cls(
@@ -69,7 +89,8 @@ class PretrainedPolicy:
         return write_folder(folder, self.policy, self.meta)
 
     @property
-    def config(self) -> PolicyConfig:
+    def config(self):
+        """The policy's config (``PolicyConfig``, or ``HierarchicalConfig``), sizes read alike."""
         return self.policy.config
 
     @property
@@ -121,12 +142,14 @@ __all__ = [  # the folder's format too: what callers of a saved policy need, fro
     "CARD_FILE",
     "CONFIG_FILE",
     "FORMAT",
+    "POLICY_CLASSES",
     "WEIGHTS_FILE",
     "PolicyActor",
     "PretrainedPolicy",
     "PretrainedPolicyError",
     "is_policy_folder",
     "model_card",
+    "policy_class",
     "save_pretrained",
     "training_summary",
     "write_folder",

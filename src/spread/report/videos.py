@@ -1,10 +1,12 @@
 """Rollout videos (mp4) of each method's final policy on every task of its stream.
 
-The final policy is the one the trainer saved after the last stage (``policies/stage_<last>``);
-each task is rolled out from its first evaluation init state with the seed of the success
-matrix's last row, so the film is that row's first episode (same env reset, same action draws,
-for runs whose results.json says ``eval_action_draws: per_episode``).
-Only the first seed of each method variant is filmed.
+The final policy is the one the trainer saved after the last stage (``policies/stage_<last>``:
+what the method acts with, BUDS' and LOTUS's hierarchical policy included); each task is rolled
+out from its first evaluation init state with the seed of the success matrix's last row, so the
+film is that row's first episode (same env reset, same action draws, for runs whose results.json
+says ``eval_action_draws: per_episode``). Only the first seed of each method variant is filmed; a
+policy that does not load (damaged, or the untrained flat policy an older BUDS or LOTUS run saved)
+is named in a note and not filmed.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
     from spread.evaluation.policy_runner import evaluate_seeded
     from spread.evaluation.video import VIDEO_SIZE
     from spread.models.text import task_embeddings
-    from spread.training.checkpoint import load_policy, saved_policy_stages, stage_policy_dir
+    from spread.training.checkpoint import CheckpointError, load_policy, saved_policy_stages, stage_policy_dir
     from spread.training.config import load_run_config
     from spread.training.seeding import matrix_eval_seed
 
@@ -38,13 +40,18 @@ def write_videos(variants: list[Variant], out_dir: Path, fps: int = 20) -> list[
                          "has no saved final policy (policies/stage_*) or config.json")  # fmt: skip
             continue
         cfg = load_run_config(run.run_dir)
-        if build_method(cfg.algo).adapts_policy_per_task:
+        method = build_method(cfg.algo)
+        if method.adapts_policy_per_task:
             why = "it evaluates each task with its own version of the policy (PackNet: a weight mask)"
             notes.append(f"videos not available for {variant.label}: {why}, which the saved one lacks")
             continue
         bench = get_benchmark(run.benchmark)
         last_stage = stages[-1]
-        policy = load_policy(stage_policy_dir(run.run_dir, last_stage))
+        try:
+            policy = load_policy(stage_policy_dir(run.run_dir, last_stage), method=method)
+        except CheckpointError as exc:  # not filmed rather than filmed wrong (an old BUDS/LOTUS run)
+            notes.append(f"videos not available for {variant.label} on {variant.benchmark}: {exc}")
+            continue
         embeddings = task_embeddings(cfg, bench, run.task_order)
         folder = out_dir / run.benchmark / _safe(variant.key_label)
         written = 0

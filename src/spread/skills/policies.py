@@ -16,19 +16,26 @@ latent from N(0, I) and takes the most likely skill.
 
 ``HierarchicalPolicy.act`` calls the meta-controller every ``meta_every`` (LOTUS: 5) steps of an
 episode and restarts the chosen skill's history when the skill changes, as LOTUS's ``get_action``.
+Its ``HierarchicalConfig`` (the run's ResNet-T sizes, the number of skills, the meta-controller's
+sizes and ``meta_every``) rebuilds it, so it saves and loads as a policy folder as ResNet-T does
+(``save_pretrained`` / ``from_pretrained``, ``spread.models.pretrained``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
 
 from spread.models.gmm import sample_gmm
 from spread.models.policy import CAMERAS, PolicyConfig, ResNetTPolicy
+from spread.models.policy_folder import StandAlonePolicy
 from spread.models.resnet import FiLMResNetEncoder
 
 MAX_SKILLS = 20  # LOTUS's MaskingLayer(max_subtasks_num=20)
@@ -164,6 +171,82 @@ class MetaController(nn.Module):
 
 
 @dataclass
+class HierarchicalConfig:
+    """Every size of a ``HierarchicalPolicy``: what its policy folder's ``policy`` section holds."""
+
+    base: PolicyConfig  # the run's ResNet-T: each sub-skill's (without language and FiLM), the meta's trunk
+    n_skills: int = 0  # sub-skills built; the trainer's part builds none and adds each it discovers
+    meta_every: int = 5  # LOTUS: the meta-controller decides every 5 steps of an episode
+    meta_latent_dim: int = 64
+    meta_layer_dims: tuple[int, int] = (300, 400)
+    meta_kl_coeff: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.base, PolicyConfig):
+            raise ValueError(
+                f"HierarchicalConfig.base must be a PolicyConfig, got {type(self.base).__name__}"
+            )
+        self.meta_layer_dims = tuple(self.meta_layer_dims)
+        counts = {
+            "n_skills": (self.n_skills, 0),
+            "meta_every": (self.meta_every, 1),
+            "meta_latent_dim": (self.meta_latent_dim, 1),
+        }
+        for name, (value, low) in counts.items():
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value:
+                raise ValueError(f"HierarchicalConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.n_skills > MAX_SKILLS:
+            raise ValueError(f"HierarchicalConfig.n_skills must be at most {MAX_SKILLS}, got {self.n_skills}")
+        dims = self.meta_layer_dims
+        if len(dims) != 2 or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in dims):
+            raise ValueError(f"HierarchicalConfig.meta_layer_dims must be two positive sizes, got {dims}")
+        kl = self.meta_kl_coeff
+        if isinstance(kl, bool) or not isinstance(kl, int | float) or not math.isfinite(kl) or kl < 0:
+            raise ValueError(f"HierarchicalConfig.meta_kl_coeff must be a number >= 0, got {kl!r}")
+
+    # what a policy folder, a PolicyRunner and `spread eval` read of any policy's config
+    @property
+    def seq_len(self) -> int:
+        return self.base.seq_len
+
+    @property
+    def image_size(self) -> int:
+        return self.base.image_size
+
+    @property
+    def joint_dim(self) -> int:
+        return self.base.joint_dim
+
+    @property
+    def gripper_dim(self) -> int:
+        return self.base.gripper_dim
+
+    @property
+    def text_dim(self) -> int:
+        return self.base.text_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.base.action_dim
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["base"] = self.base.to_dict()
+        data["meta_layer_dims"] = list(self.meta_layer_dims)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> HierarchicalConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown HierarchicalConfig keys {unknown}; known keys: {sorted(known)}")
+        if not isinstance(data.get("base"), Mapping):
+            raise ValueError("HierarchicalConfig needs 'base', the sub-skills' PolicyConfig (an object)")
+        return cls(**{**data, "base": PolicyConfig.from_dict(data["base"])})
+
+
+@dataclass
 class _Episode:
     step: int = 0
     skill: int = -1
@@ -171,22 +254,37 @@ class _Episode:
     subgoal: torch.Tensor | None = None
 
 
-class HierarchicalPolicy(nn.Module):
-    """``act(batch, generator)`` as a flat policy: the meta-controller picks, a sub-skill acts."""
+class HierarchicalPolicy(StandAlonePolicy, nn.Module):
+    """``act(batch, generator, episodes)`` as a flat policy: the meta-controller picks, a sub-skill acts."""
 
+    config_class = HierarchicalConfig  # what a saved folder's "policy" section is read into
     MAX_EPISODES = 1024  # per-episode states kept (an evaluation runs tens of episodes)
 
-    def __init__(self, skills: nn.ModuleList, meta: MetaController, meta_every: int = 5):
+    def __init__(self, config: HierarchicalConfig):
         super().__init__()
-        self.skills, self.meta, self.meta_every = skills, meta, meta_every
+        c = config
+        # the meta-controller first: a part's run draws its initial weights before any skill's
+        meta = MetaController(c.base, c.meta_latent_dim, c.meta_layer_dims, c.meta_kl_coeff)
+        self.skills = nn.ModuleList(SubskillPolicy(c.base) for _ in range(c.n_skills))
+        self.meta = meta
+        self._config = c
         self._episodes: OrderedDict = OrderedDict()
 
+    @property
+    def config(self) -> HierarchicalConfig:
+        """The config that rebuilds this policy, with the skills it holds now."""
+        return dataclasses.replace(self._config, n_skills=len(self.skills))
+
+    @property
+    def meta_every(self) -> int:
+        return self._config.meta_every
+
     def reset(self) -> None:
+        """Forget every episode (``PolicyRunner.reset`` calls this before an evaluation)."""
         self._episodes.clear()
 
     def _episode(self, key) -> _Episode:
-        # PolicyRunner gives every episode its own generator for the episode's whole life, so the
-        # generator identifies the episode; without one every call starts afresh
+        # without a key (a caller that does not say which episode a row is) every call starts afresh
         if key is None:
             return _Episode()
         if key not in self._episodes:
@@ -196,13 +294,16 @@ class HierarchicalPolicy(nn.Module):
         return self._episodes[key]
 
     @torch.no_grad()
-    def act(self, batch: dict, generator=None) -> torch.Tensor:
+    def act(self, batch: dict, generator=None, episodes=None) -> torch.Tensor:
+        """Actions (N, A) at the windows' last step; ``episodes``: one key per row, the same for
+        every step of an episode (``PolicyRunner`` gives them), which keeps the episode's skill."""
         n = batch["joint_states"].shape[0]
         generators = list(generator) if isinstance(generator, list | tuple) else [generator] * n
+        keys = list(episodes) if episodes is not None else [None] * n
         actions = []
         for row in range(n):
             gen = generators[row]
-            episode = self._episode(gen if isinstance(generator, list | tuple) else None)
+            episode = self._episode(keys[row])
             window = {key: value[row : row + 1] for key, value in batch.items()}
             if episode.step % self.meta_every == 0 or episode.subgoal is None:
                 skill, subgoal = self.meta.predict(window, gen)

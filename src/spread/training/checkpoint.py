@@ -34,7 +34,8 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 from spread.files import atomic_write_bytes, atomic_write_json, make_dir, sha256_file
-from spread.models.policy_folder import weights_bytes
+from spread.models.policy_folder import misfit, weights_bytes
+from spread.models.pretrained import DEFAULT_POLICY_CLASS, policy_class
 
 _TREE_KEY = "spread_tree"
 CHECKSUMS = "checksums.json"
@@ -121,13 +122,22 @@ def saved_policy_stages(run_dir: Path) -> list[int]:
     return sorted(int(suffix) for suffix in suffixes if suffix.isdigit())
 
 
+def policy_config_json(policy: torch.nn.Module) -> dict[str, Any]:
+    """A saved policy's config.json: its config, with ``policy_class`` naming a class other than
+    ResNet-T (a folder naming none, as every one written before, holds a ResNet-T)."""
+    config = policy.config.to_dict()
+    name = type(policy).__name__
+    return config if name == DEFAULT_POLICY_CLASS else {"policy_class": name, **config}
+
+
 def save_policy(folder: Path, policy: torch.nn.Module) -> dict[str, str]:
-    """``model.safetensors`` + ``config.json`` (the PolicyConfig), each written atomically; their sha256."""
+    """``model.safetensors`` + ``config.json`` (``policy_config_json``), each written atomically;
+    their sha256."""
     folder = Path(folder)
     make_dir(folder)
     return {
         "model.safetensors": atomic_write_bytes(folder / "model.safetensors", weights_bytes(policy)),
-        "config.json": atomic_write_json(folder / "config.json", policy.config.to_dict()),
+        "config.json": atomic_write_json(folder / "config.json", policy_config_json(policy)),
     }
 
 
@@ -141,18 +151,37 @@ def load_policy_state(folder: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: unreadable policy weights ({exc})") from None
 
 
-def load_policy(folder: Path, device: str | torch.device = "cpu"):
-    """Rebuild a saved ResNet-T policy (eval mode) from ``folder``."""
-    from spread.models import PolicyConfig, ResNetTPolicy
+def load_policy(folder: Path, device: str | torch.device = "cpu", method=None):
+    """Rebuild a saved policy (eval mode) from ``folder``: a ResNet-T, or the class its config names.
 
+    With ``method`` (the run's ``algos.Method``), the flat policy of a method that acts through a
+    model of its own (``trains_policy`` False: BUDS, LOTUS) is refused: their runs saved that
+    untrained policy before they saved the hierarchical one.
+    """
     config_path = Path(folder) / "config.json"
     if not config_path.is_file():
         raise CheckpointError(f"{config_path}: policy config is missing")
     try:
-        policy = ResNetTPolicy(PolicyConfig.from_dict(json.loads(config_path.read_text())))
+        config = json.loads(config_path.read_text())
+        if not isinstance(config, dict):
+            raise TypeError(f"a {type(config).__name__}, not an object")
+        cls = policy_class(config.pop("policy_class", None))
+        policy = cls(cls.config_class.from_dict(config))
     except (OSError, ValueError, TypeError, KeyError, RecursionError) as exc:
         raise CheckpointError(f"{config_path}: unreadable policy config ({exc})") from None
-    policy.load_state_dict(load_policy_state(folder))
+    if method is not None and not method.trains_policy and cls.__name__ == DEFAULT_POLICY_CLASS:
+        raise CheckpointError(
+            f"{folder} holds the flat ResNet-T policy, which {method.name} never trains (saved in place "
+            "of its hierarchical policy by an older spread); the run's `spread train` command rewrites "
+            "its last stage's policy and RUN/policy from the checkpoint"
+        )
+    state = load_policy_state(folder)
+    problems = misfit(policy, state)
+    if problems:
+        raise CheckpointError(
+            f"{Path(folder) / 'model.safetensors'} does not fit the policy of config.json: {problems}"
+        )
+    policy.load_state_dict(state)
     return policy.to(device).eval()
 
 

@@ -317,7 +317,7 @@ class Trainer:
 
         cfg = self.cfg
         task = self.task_order[position]
-        policy = self.method.eval_policy(policy, stage, self.ctx)
+        policy = self.method.eval_policy(self.method.acting_policy(policy, self.ctx), stage, self.ctx)
         runner = PolicyRunner(policy, self.embeddings[position], cfg.data.seq_len, self.device, seed=seed)
         started = time.perf_counter()
         result = evaluate_seeded(
@@ -826,7 +826,7 @@ class Trainer:
                     self.results["success_matrix"][tau][position] = rate
         self._log_stage_end(stage, row)
         self._record_drift()
-        save_policy(stage_policy_dir(self.out, stage), self.policy)
+        save_policy(stage_policy_dir(self.out, stage), self.acting_policy)
         self.write_results()
         self._checkpoint({"stage": stage + 1, "epoch": -1, "best_score": -1.0, "best_epoch": 0})
 
@@ -843,11 +843,19 @@ class Trainer:
                 self.results["drift"].setdefault(name, []).append(value)
         self.probe_latents = latents
 
+    @property
+    def acting_policy(self) -> torch.nn.Module:
+        """What the method acts with and the run saves: the trainer's policy, or the model a part
+        trains in its place (BUDS' and LOTUS's hierarchical policy; ``Part.acting_policy``)."""
+        return self.method.acting_policy(self.policy, self.ctx)
+
     def _repair_saved_policies(self) -> None:
         """A complete run's saved policies against its checkpoint, which holds the last stage's:
-        that stage's policy and RUN/policy are rewritten when damaged or missing; a damaged earlier
-        stage is named in a warning (no checkpoint holds it any more)."""
-        expected = {k: v.detach().cpu() for k, v in self.policy.state_dict().items()}
+        that stage's policy and RUN/policy are rewritten when damaged, missing or of another model
+        (the flat policy a BUDS or LOTUS run saved before it saved its hierarchical one); a damaged
+        earlier stage is named in a warning (no checkpoint holds it any more)."""
+        policy = self.acting_policy
+        expected = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
         last = len(self.stages) - 1
         for stage in range(last + 1):
             folder = stage_policy_dir(self.out, stage)
@@ -859,7 +867,7 @@ class Trainer:
                     continue
                 state = {}
             if stage == last and not _same_weights(state, expected):
-                save_policy(folder, self.policy)
+                save_policy(folder, policy)
         try:
             final = PretrainedPolicy.from_pretrained(self.out / FINAL_POLICY_DIR).policy.state_dict()
         except PretrainedPolicyError:
@@ -871,7 +879,7 @@ class Trainer:
         """RUN/policy/: the final policy as a folder that stands alone (spread.models.pretrained)."""
         if self.method.adapts_policy_per_task:
             return  # PackNet acts with a weight mask per task, which a policy folder does not hold
-        self.policy.save_pretrained(
+        self.acting_policy.save_pretrained(
             self.out / FINAL_POLICY_DIR,
             benchmark=self.cfg.benchmark,
             tasks=self.bench.tasks,
