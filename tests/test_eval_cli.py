@@ -11,8 +11,10 @@ import torch
 
 import spread.evaluation
 import spread.evaluation.rollout
+from spread.benchmarks import get_benchmark
 from spread.cli import main
 from spread.commands.eval import heldout_init_ids
+from spread.results import new_results, write_results
 from spread.training.checkpoint import save_policy, stage_policy_dir
 from spread.training.config import load_run_config, resolve_config
 from spread.training.seeding import matrix_eval_seed
@@ -183,6 +185,19 @@ def fabricated_run(run_dir, root, **changes):
     return fake
 
 
+def test_a_changed_results_file_is_refused_in_one_line(trained, tmp_path, capsys):
+    """eval reads the run's results.json as the report does: its digest vouches for the task stream."""
+    fake = tmp_path / "edited"
+    shutil.copytree(trained[0], fake)
+    results = json.loads((fake / "results.json").read_text())
+    results["task_order"] = results["task_order"][::-1]  # a hand edit that keeps the schema
+    (fake / "results.json").write_text(json.dumps(results))
+    assert main(["eval", str(fake), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not match its digest" in err[0] and "results.json" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize(
     "changes, named",
     [
@@ -286,9 +301,12 @@ def test_a_libero_policy_runs_on_libero(tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
-    matrix = [[None, None], [None, None]]
-    (run_dir / "results.json").write_text(json.dumps({"task_order": [0, 1], "stages": [[0], [1]],
-                                                      "success_matrix": matrix}))  # fmt: skip
+    bench = get_benchmark("libero_object")
+    tasks = [{"index": k, "name": bench.task(k).name, "language": bench.task(k).language} for k in (0, 1)]
+    results = new_results(benchmark="libero_object", algo="er", seed=0, preset="smoke",
+                          protocol={"name": "sequential"}, model_selection="official", config=cfg.to_dict(),
+                          tasks=tasks, task_order=[0, 1], stages=[[0], [1]], versions={})  # fmt: skip
+    write_results(run_dir / "results.json", results)
     save_policy(stage_policy_dir(run_dir, 0), ResNetTPolicy(build_policy_config(cfg, 7, 2, 384)))
     out = tmp_path / "eval"
     args = ["--init-states", "3", "--max-steps", "3", "--videos", "--no-progress", "--out", str(out)]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import re
 import sys
 import time
@@ -31,7 +30,7 @@ from spread.evaluation.records import (
     same_evaluation,
     write_eval,
 )
-from spread.results import is_index
+from spread.results import ResultsError, is_index, read_results
 
 # derived_seed's stream for tasks outside the run's stream (the trainer's: 1 selection, 2 matrix)
 OTHER_TASK_STREAM = 3
@@ -177,26 +176,17 @@ def locate_policy(path: Path) -> SavedPolicy:
 
 
 def _read_results(run_dir: Path) -> dict:
+    """The run's results.json as the report reads it (schema and digest checked), plus its stages."""
     path = run_dir / "results.json"
     try:
-        results = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError) as exc:  # missing, not UTF-8, not JSON, nested too deep
-        reason = "nested too deep" if isinstance(exc, RecursionError) else exc
-        raise EvalError(f"{path}: unreadable ({reason}); the run's task stream is read from it") from None
-    if not isinstance(results, dict):
-        raise EvalError(f"{path} holds a {type(results).__name__}, not a run's results.json (an object)")
-    missing = [key for key in ("task_order", "stages", "success_matrix") if key not in results]
-    if missing:
-        raise EvalError(f"{path} lacks {missing}: not a run's results.json")
-    order, stages = results["task_order"], results["stages"]
-    if not isinstance(order, list) or not all(map(is_index, order)):
-        raise EvalError(f"{path}: task_order must be a list of task indices, got {order!r}")
+        results = read_results(path).raw
+    except ResultsError as exc:
+        raise EvalError(f"{exc}; the run's task stream is read from it") from None
+    order, stages = results["task_order"], results.get("stages")
     if not isinstance(stages, list) or not all(
         isinstance(stage, list) and all(is_index(p) and p < len(order) for p in stage) for stage in stages
     ):
         raise EvalError(f"{path}: stages must be lists of positions in task_order, got {stages!r}")
-    if not isinstance(results["success_matrix"], list):
-        raise EvalError(f"{path}: success_matrix must be a list of rows")
     return results
 
 
