@@ -19,28 +19,30 @@ DEMO_BENCHMARK = "tabletop_goal"
 DEMO_ALGOS = ("sequential", "er", "spread")
 
 # The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ
-# 2-3x in speed), so about 8 on the one it was sized on. It keeps `quick`'s model and learning
-# rate (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2 tasks of tabletop_goal ("put
-# the red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
-# overwrites and replay keeps) from 50 demonstrations each: 10 passes for the first task, trained
-# once and shared by the three methods (spread/training/first_stage.py), 5 for the second,
-# evaluated at epochs 0, 5 and 10 on 5 episodes of at most 150 steps in 5 worker processes.
-# Measured: docs/report.md.
+# up to 2x in speed), 10 on the one it was sized on. It keeps `quick`'s model and learning rate
+# (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2 tasks of tabletop_goal ("put the
+# red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
+# overwrites and replay keeps) from 50 demonstrations each: 25 passes for the first task (`quick`'s
+# own; 10 learnt it to 1 of 5 episodes), trained once and shared by the three methods
+# (spread/training/first_stage.py), 5 for the second, each evaluated at its start and end on 10
+# episodes of at most 150 steps in 5 worker processes. Measured: docs/report.md.
 DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
 # and start-up add to the bare training steps it times (docs/report.md, "spread quickstart"), and the
 # seconds to record one demonstration.
 WINDOWS_PER_DEMO = {"tabletop_goal": 65, "tabletop_object": 74, "tabletop_spatial": 69}
-OVERHEAD = 1.5
+OVERHEAD = 1.9  # measured 1.2-1.4x the former 1.5 over three idle runs of 2026-12-24
 RECORD_S_PER_DEMO = 0.33
 DEMO_OVERRIDES: dict[str, tuple[str, ...]] = {
     "quick": (
         "protocol.n_tasks=2",
-        "train.first_stage_epochs=10",
+        "train.first_stage_epochs=25",
         "train.n_epochs=5",
-        "eval.every=5",
-        "eval.n_episodes=5",
+        # the first stage's curve at its start and end: model selection keeps the end of its cosine
+        # schedule, which 5-episode readings every 5 epochs traded for an earlier, worse epoch
+        "eval.every=25",
+        "eval.n_episodes=10",
         "eval.n_envs=5",  # in this process instead, 5 failing episodes of 1 policy took longer
         # successes take ~65 steps, a failure the benchmark's 250: cap the failures (40 demos
         # instead of 50 learnt nothing in these passes)
@@ -65,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset",
         choices=sorted(DEMO_OVERRIDES),
         default="quick",
-        help="quick: the comparison (8 minutes here, 15 at most); smoke: a seconds-long check of every stage",
+        help="quick: the comparison (10 minutes here, 15 at most); smoke: seconds, a check of every stage",
     )
     parser.add_argument("--benchmark", default=DEMO_BENCHMARK, help="an embedded benchmark (tabletop_*)")
     parser.add_argument("--seed", type=int, default=0)
