@@ -26,7 +26,8 @@ count (``eval.n_envs``); it is exact for a run trained on the CPU (checked on gr
 for one trained on a GPU. Runs whose results.json has ``eval_action_draws: per_episode`` drew each
 episode's actions from its own stream, so their entries do not depend on that worker count;
 older runs are replayed with the shared stream they used.
-A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused.
+A method that adapts the policy per task at evaluation (PackNet's weight masks) is refused, and so
+is one that acts through a hierarchical policy (BUDS, LOTUS: `spread eval` runs theirs).
 
 ``--bn-draws N``: how much of the selected score is the BatchNorm statistics. The policy is
 evaluated in eval mode with running statistics that average roughly the last ten training
@@ -136,10 +137,16 @@ def main() -> None:
         listed = ", ".join(f"stage_{k}" for k in saved_policy_stages(args.run_dir)) or "none"
         parser.error(f"{args.run_dir} has no policy saved after stage {args.stage} (saved: {listed})")
     cfg = load_run_config(args.run_dir)
-    if build_method(cfg.algo).adapts_policy_per_task:
+    method = build_method(cfg.algo)
+    if method.adapts_policy_per_task:
         parser.error(
             f"{cfg.algo.name} evaluates each task with its own version of the policy (PackNet: a weight "
             "mask), which the saved policy does not hold"
+        )
+    if not method.trains_policy:
+        parser.error(
+            f"{cfg.algo.name} acts through a hierarchical policy (sub-skills and a meta-controller); "
+            "this probe reads a ResNet-T's tokens and its checkpoint's flat policy: use `spread eval`"
         )
     bench = get_benchmark(results["benchmark"])
     learnt = [k for stage in results["stages"][: args.stage + 1] for k in stage]

@@ -104,6 +104,26 @@ def probe(run_dir, *flags):
     return result.stdout
 
 
+def test_probe_policy_refuses_a_hierarchical_policy_in_one_line(tmp_path):
+    """LOTUS and BUDS act through sub-skills and a meta-controller: the probe's ResNet-T readings
+    (and a checkpoint's flat policy) would describe a policy that never acted."""
+    from spread.training import resolve_config
+
+    run_dir = tmp_path / "lotus"
+    (run_dir / "policies" / "stage_1").mkdir(parents=True)
+    cfg = resolve_config("tabletop_object", "lotus", 0, "smoke", [])
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
+    (run_dir / "results.json").write_text(json.dumps({"benchmark": "tabletop_object"}))
+    result = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "probe_policy.py"), str(run_dir), "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "acts through a hierarchical policy" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
 def test_probe_policy_swap_prints_a_scene_by_instruction_table(grid):
     out = probe(grid / "tabletop_object" / "er" / "seed0", "--swap")
     rows = [line for line in out.splitlines() if line.startswith("task ")]
