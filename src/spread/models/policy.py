@@ -152,15 +152,21 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig keys {unknown}; known keys: {sorted(known)}")
-        required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
-        missing = sorted(required - set(data))
-        if missing:
-            raise ValueError(f"PolicyConfig is missing required keys {missing}")
+        check_config_keys(cls, data)
         return cls(**data)
+
+
+def check_config_keys(cls: type, data: Mapping[str, Any]) -> None:
+    """A saved config's keys against its dataclass ``cls``: a ValueError naming the unknown keys, or
+    the required ones (no default) it lacks."""
+    fields = dataclasses.fields(cls)
+    known = {f.name for f in fields}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
+    missing = sorted({f.name for f in fields if f.default is dataclasses.MISSING} - set(data))
+    if missing:
+        raise ValueError(f"{cls.__name__} is missing required keys {missing}")
 
 
 class PolicyOutput(NamedTuple):

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from spread.models.gmm import sample_gmm
-from spread.models.policy import CAMERAS, PolicyConfig, ResNetTPolicy
+from spread.models.policy import CAMERAS, PolicyConfig, ResNetTPolicy, check_config_keys
 from spread.models.policy_folder import StandAlonePolicy
 from spread.models.resnet import FiLMResNetEncoder
 
@@ -237,12 +237,9 @@ class HierarchicalConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> HierarchicalConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown HierarchicalConfig keys {unknown}; known keys: {sorted(known)}")
-        if not isinstance(data.get("base"), Mapping):
-            raise ValueError("HierarchicalConfig needs 'base', the sub-skills' PolicyConfig (an object)")
+        check_config_keys(cls, data)
+        if not isinstance(data["base"], Mapping):
+            raise ValueError("HierarchicalConfig's 'base' must be the sub-skills' PolicyConfig (an object)")
         return cls(**{**data, "base": PolicyConfig.from_dict(data["base"])})
 
 
