@@ -610,3 +610,32 @@ def test_policy_runner_token_queue_matches_full_windows(torch):
             "step": np.array([step, step]),
         }
         np.testing.assert_allclose(cached(obs), plain(obs), atol=1e-5)
+
+
+def test_policy_runner_acts_in_eval_mode_and_restores_each_module(torch):
+    """Every module is in eval mode while the policy acts; afterwards each keeps its own mode
+    (here a BatchNorm a method froze in eval inside a training policy), not the policy's."""
+    from spread.evaluation import PolicyRunner
+    from spread.models import PolicyConfig, ResNetTPolicy
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig.small(image_size=16, joint_dim=3, gripper_dim=2, text_dim=5, seq_len=3)
+    policy = ResNetTPolicy(cfg).train()
+    frozen = next(m for m in policy.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    frozen.eval()
+    seen = []
+    hooks = [m.register_forward_hook(lambda m, i, o: seen.append(m.training)) for m in policy.modules()]
+    runner = PolicyRunner(policy, torch.ones(5), seq_len=3)
+    rng = np.random.default_rng(0)
+    obs = {
+        "agentview_rgb": rng.integers(0, 255, (2, 16, 16, 3), dtype=np.uint8),
+        "eye_in_hand_rgb": rng.integers(0, 255, (2, 16, 16, 3), dtype=np.uint8),
+        "joint_states": rng.normal(size=(2, 3)).astype(np.float32),
+        "gripper_states": rng.normal(size=(2, 2)).astype(np.float32),
+    }
+    runner(obs)
+    for hook in hooks:
+        hook.remove()
+    assert seen and not any(seen)
+    assert not frozen.training
+    assert all(m.training for m in policy.modules() if m is not frozen)

@@ -26,6 +26,7 @@ trainer's evaluations and `spread eval` both drive a policy this way, so they ac
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 from collections import deque
 from collections.abc import Sequence
@@ -36,6 +37,20 @@ import torch
 from spread.benchmarks.base import ACTION_DIM, OBS_KEYS
 from spread.data.hdf5 import is_image_key
 from spread.evaluation.rollout import POLICY_STREAM, episode_seed
+from spread.models.policy import eval_mode
+
+
+@contextlib.contextmanager
+def _eval_calls(policy):
+    """A policy that is no torch module but has ``eval``/``train`` (or neither): called as such."""
+    was_training = getattr(policy, "training", False)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    try:
+        yield policy
+    finally:
+        if was_training:
+            policy.train()
 
 
 class PolicyRunner:
@@ -99,10 +114,8 @@ class PolicyRunner:
         episodes = [int(e) for e in obs_batch.get("episode", range(n))]
         init_states = [int(i) for i in obs_batch.get("init_state", episodes)]
         steps = obs_batch.get("step")
-        was_training = getattr(self.policy, "training", False)
-        if hasattr(self.policy, "eval"):
-            self.policy.eval()
-        try:
+        modes = eval_mode(self.policy) if isinstance(self.policy, torch.nn.Module) else _eval_calls(self.policy)
+        with modes:
             with torch.no_grad():
                 if self.caches_tokens:
                     frames = self.make_batch([[row] for row in self._rows(obs_batch, n)])
@@ -147,9 +160,6 @@ class PolicyRunner:
                     if out.shape != expected:
                         raise ValueError(f"policy.act returned shape {tuple(out.shape)}; expected {expected}")
                     actions[rows] = out
-        finally:
-            if was_training:
-                self.policy.train()
         return actions.numpy()
 
     def _rows(self, obs_batch: dict, n: int) -> list[dict]:

@@ -40,6 +40,7 @@ from spread.data.augment import Augmenter
 from spread.data.dataset import BatchStream, SequenceDataset, to_policy_batch
 from spread.data.demos import record_demos
 from spread.files import sha256_file
+from spread.models.policy import eval_mode
 from spread.models.pretrained import PretrainedPolicy, PretrainedPolicyError
 from spread.models.text import task_embeddings
 from spread.results import RESULTS_FILE, new_results, write_results
@@ -834,10 +835,8 @@ class Trainer:
     def _record_drift(self) -> None:
         from spread.metrics import representation_drift
 
-        was_training = self.policy.training
-        self.policy.eval()
-        latents = {k: v.float().cpu() for k, v in self.policy(self.probe_batch).latents.items()}
-        self.policy.train(was_training)
+        with eval_mode(self.policy):
+            latents = {k: v.float().cpu() for k, v in self.policy(self.probe_batch).latents.items()}
         if self.probe_latents is not None:
             for name, value in representation_drift(self.probe_latents, latents).items():
                 self.results["drift"].setdefault(name, []).append(value)
