@@ -141,6 +141,12 @@ class Method:
         return any(type(p).eval_policy is not Part.eval_policy for p in self.parts)
 
     @property
+    def acts_with_trainer_policy(self) -> bool:
+        """Whether the trainer's ResNet-T is the model that acts (not BUDS' or LOTUS's skills and
+        meta-controller, ``Part.acting_policy``): only then do its tokens' drift describe the method."""
+        return all(type(p).acting_policy is Part.acting_policy for p in self.parts)
+
+    @property
     def shares_first_stage(self) -> bool:
         """Whether the first stage is plain behaviour cloning, the same for every such method."""
         return not self.joint_all_tasks and all(p.plain_first_stage for p in self.parts)

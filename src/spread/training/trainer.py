@@ -835,6 +835,8 @@ class Trainer:
     def _record_drift(self) -> None:
         from spread.metrics import representation_drift
 
+        if not self.method.acts_with_trainer_policy:
+            return  # BUDS' and LOTUS's ResNet-T never acts: its drift (BatchNorm statistics) says nothing
         with eval_mode(self.policy):
             latents = {k: v.float().cpu() for k, v in self.policy(self.probe_batch).latents.items()}
         if self.probe_latents is not None:
