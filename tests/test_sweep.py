@@ -295,3 +295,17 @@ def test_real_trainer_smoke_run_then_skip(tmp_path: Path, monkeypatch) -> None:
     )
     assert (tmp_path / "report" / "table1.md").is_file()
     assert run_sweep([spec], tmp_path, backend="sequential", log=quiet, report=False).count("skipped") == 1
+
+
+def test_demos_are_recorded_one_process_per_task_on_the_free_cores(tmp_path: Path, monkeypatch) -> None:
+    import spread.data.demos
+
+    calls = []
+    monkeypatch.setattr(spread.data.demos, "record_demos", lambda *a, **kw: calls.append(kw))
+    spec = RunSpec("tabletop_goal", "er", 0, "smoke", ("protocol.n_tasks=2",))
+    monkeypatch.setattr(sweep, "usable_cores", lambda: 4)
+    sweep.prepare_demos([spec], tmp_path, log=lambda message: None)
+    assert calls[-1]["tasks"] == [0, 1] and calls[-1]["workers"] == 2
+    monkeypatch.setattr(sweep, "usable_cores", lambda: 1)
+    sweep.prepare_demos([spec], tmp_path, log=lambda message: None)
+    assert calls[-1]["workers"] == 0  # one core: in this process, without spawning

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import time
 import traceback
@@ -391,7 +392,17 @@ def prepare_demos(specs: list[RunSpec], out: Path, log=print) -> None:
         bench = get_benchmark(benchmark)
         tasks = list(bench.task_orders()[order])[: n_tasks or None]
         log(f"sweep: demos for {benchmark} ({len(tasks)} tasks x {n_demos}, {image_size} px) in {demo_dir}")
-        record_demos(bench, Path(demo_dir), tasks=tasks, num_demos=n_demos, image_size=image_size)
+        # one process per task on the free cores: the files are the same as recorded in this process
+        workers = min(len(tasks), usable_cores())
+        record_demos(
+            bench, Path(demo_dir), tasks=tasks, num_demos=n_demos, image_size=image_size,
+            workers=workers if workers > 1 else 0,
+        )  # fmt: skip
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int = 0) -> Outcome:

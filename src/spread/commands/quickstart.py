@@ -233,7 +233,9 @@ def training_threads() -> int:
     "Busy" is measured now (CPU time over half a second), not by the load average, which still
     counts the `pip install` that README's command ran just before.
     """
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from spread.sweep import usable_cores
+
+    cores = usable_cores()
     busy = busy_cores()
     return max(1, min(cores, round(cores - busy)))
 
