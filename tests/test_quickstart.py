@@ -95,12 +95,14 @@ def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     monkeypatch.setattr(
         demo, "step_seconds", lambda cfg, batch_size, teacher: 0.001 * batch_size + 0.01 * teacher
     )
+    monkeypatch.setattr("spread.sweep.usable_cores", lambda: 2)
     estimate = demo.announce_estimate(specs, tmp_path / "no_demos")
     steps = -(-50 * demo.WINDOWS_PER_DEMO[demo.DEMO_BENCHMARK] // 32)  # per pass over 50 demos
     # 25 passes of stage 0 once at 32 (the sweep shares it); 5 of stage 1 at 32 (Sequential) or 64
     # (ER, SPREAD with its teacher)
     train = steps * (25 * 0.032 + 5 * (0.032 + 2 * 0.064 + 0.01))
-    assert estimate == pytest.approx(demo.OVERHEAD * train + demo.RECORD_S_PER_DEMO * 2 * 50)
+    # the 2 tasks' 100 demonstrations record in 2 processes on the 2 cores
+    assert estimate == pytest.approx(demo.OVERHEAD * train + demo.RECORD_S_PER_DEMO * 2 * 50 / 2)
     out, err = capsys.readouterr()
     assert f"about {estimate / 60:.0f} min" in out and "spread 0.07 s" in out and not err
     monkeypatch.setattr(demo, "step_seconds", lambda cfg, batch_size, teacher: 1.0)

@@ -30,7 +30,7 @@ DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
 # and start-up add to the bare training steps it times (docs/report.md, "spread quickstart"), and the
-# seconds to record one demonstration.
+# seconds to record one demonstration in one process.
 WINDOWS_PER_DEMO = {"tabletop_goal": 65, "tabletop_object": 74, "tabletop_spatial": 69}
 OVERHEAD = 1.9  # measured 1.2-1.4x the former 1.5 over three idle runs of 2026-12-24
 RECORD_S_PER_DEMO = 0.33
@@ -199,6 +199,7 @@ def input_dims(benchmark: str, text_encoder: str) -> tuple[int, int, int]:
 def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
     """The demo's wall time here: its schedule's steps times a measured step, plus overheads."""
     from spread.algos import build_method
+    from spread.sweep import usable_cores
     from spread.training import resolve_config
 
     total, step_s, first_stage_trained = 0.0, {}, False
@@ -221,7 +222,8 @@ def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
         )
         total += OVERHEAD * train
         if record and spec is specs[0]:
-            total += RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks
+            # the sweep records one task per process on the free cores
+            total += RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks / min(n_tasks, usable_cores())
     return total, step_s
 
 
