@@ -114,8 +114,8 @@ class PolicyRunner:
         episodes = [int(e) for e in obs_batch.get("episode", range(n))]
         init_states = [int(i) for i in obs_batch.get("init_state", episodes)]
         steps = obs_batch.get("step")
-        modes = eval_mode(self.policy) if isinstance(self.policy, torch.nn.Module) else _eval_calls(self.policy)
-        with modes:
+        in_eval = eval_mode if isinstance(self.policy, torch.nn.Module) else _eval_calls
+        with in_eval(self.policy):
             with torch.no_grad():
                 if self.caches_tokens:
                     frames = self.make_batch([[row] for row in self._rows(obs_batch, n)])
