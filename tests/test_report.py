@@ -674,25 +674,26 @@ def test_saved_policy_evaluations_sit_beside_the_success_matrix(tmp_path: Path) 
     assert any("eval_cut.json is not a readable eval.json" in note for note in report.notes)
 
 
-def _paired_root(tmp_path: Path) -> tuple[Path, dict]:
-    """ER and SPREAD from one first stage (its cache key) per block; returns the root and the AUC of
-    each (algo, benchmark, seed)."""
-    root, auc = tmp_path / "runs", {}
+def _paired_root(tmp_path: Path) -> tuple[Path, dict, dict]:
+    """ER and SPREAD from one first stage (its cache key) per block; returns the root, and the AUC
+    and mean language drift of each (algo, benchmark, seed)."""
+    root, auc, language = tmp_path / "runs", {}, {}
     for benchmark in ("tabletop_object", "tabletop_goal"):
         for seed in (10, 11, 12):
             for algo in ("er", "spread"):
                 results = synthetic_results(algo, seed, benchmark, first_stage={"key": f"{benchmark}/{seed}"})
                 auc[algo, benchmark, seed] = results["metrics"]["auc"]
+                language[algo, benchmark, seed] = np.mean(results["drift"]["language"])
                 write_run(root, results)
     # ER alone on a block: nothing to pair it with
     write_run(root, synthetic_results("er", 13, "tabletop_goal", first_stage={"key": "goal/13"}))
-    return root, auc
+    return root, auc, language
 
 
 def test_paired_differences_interval_and_sign_flip_p_match_a_reference(tmp_path: Path) -> None:
     from spread.report.paired import paired_comparisons
 
-    root, auc = _paired_root(tmp_path)
+    root, auc, language = _paired_root(tmp_path)
     (group,) = group_runs(load_runs([root]).runs, default_config)
     (comparison,) = paired_comparisons(group)
     assert (comparison.a, comparison.b) == ("SPREAD", "ER")  # the later method minus the earlier
@@ -707,7 +708,11 @@ def test_paired_differences_interval_and_sign_flip_p_match_a_reference(tmp_path:
     np.testing.assert_allclose(stat.interval, (d.mean() - half, d.mean() + half), rtol=1e-4)
     flips = [abs(sum(x if (mask >> i) & 1 else -x for i, x in enumerate(d))) / 6 for mask in range(64)]
     assert stat.p == pytest.approx(np.mean([f >= abs(d.mean()) - 1e-12 for f in flips]))
-    assert set(comparison.stats) == {"auc", "nbt", "fwt", "final", "fresh"}
+    drifts = {f"drift_{m}" for m in ("agentview", "eye_in_hand", "language", "joint", "gripper")}
+    assert set(comparison.stats) == {"auc", "nbt", "fwt", "final", "fresh"} | drifts
+    expected = [language["spread", b, s] - language["er", b, s]
+                for b in ("tabletop_goal", "tabletop_object") for s in (10, 11, 12)]  # fmt: skip
+    np.testing.assert_allclose(comparison.stats["drift_language"].differences, expected)
 
 
 def test_runs_of_other_first_stages_are_not_paired(tmp_path: Path) -> None:
@@ -730,10 +735,11 @@ def test_runs_of_other_first_stages_are_not_paired(tmp_path: Path) -> None:
 
 
 def test_report_writes_the_paired_table_figure_and_summary(tmp_path: Path) -> None:
-    root, _ = _paired_root(tmp_path)
+    root, _, _ = _paired_root(tmp_path)
     report = build_report([root], tmp_path / "report", default_config=default_config)
     text = report.index.read_text()
     assert "Paired differences over shared first stages" in text and "| SPREAD − ER | 6 |" in text
+    assert "| comparison | blocks | agentview drift | eye_in_hand drift | language drift |" in text
     assert (tmp_path / "report" / "figures" / "paired_auc.png").exists()
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
     (paired,) = summary["groups"][0]["paired"]

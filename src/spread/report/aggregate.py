@@ -400,12 +400,17 @@ def _fresh_tasks(run: RunResult) -> float | None:
     return float((diagonal >= FRESH_TASK_SUCCESS).sum()) if np.isfinite(diagonal).all() else None
 
 
-def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
-    def mean_drift(run: RunResult) -> float | None:
+DRIFT_MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")  # the paper's order
+
+
+def mean_drift(modality: str) -> Callable[[RunResult], float | None]:
+    """A run's mean over task changes of ``modality``'s drift (None where it recorded none)."""
+
+    def of_run(run: RunResult) -> float | None:
         values = run.drift.get(modality) or []
         return float(np.mean(values)) if values else None
 
-    return mean_drift
+    return of_run
 
 
 # What a run's lifelong metrics leave out: how good its last policy is on every task, how many
@@ -414,8 +419,8 @@ def _mean_drift(modality: str) -> Callable[[RunResult], float | None]:
 RUN_QUANTITIES: dict[str, Callable[[RunResult], float | None]] = {
     "final": _final_success,
     "fresh": _fresh_tasks,
-    "drift_agentview": _mean_drift("agentview"),
-    "drift_eye_in_hand": _mean_drift("eye_in_hand"),
+    "drift_agentview": mean_drift("agentview"),
+    "drift_eye_in_hand": mean_drift("eye_in_hand"),
 }
 
 
@@ -450,6 +455,7 @@ def mean_stderr_over_seeds(series: list[np.ndarray]) -> tuple[np.ndarray, np.nda
 
 __all__ = [
     "ABLATION_FAMILIES",
+    "DRIFT_MODALITIES",
     "METRIC_NAMES",
     "RUN_QUANTITIES",
     "GroupKey",
@@ -459,6 +465,7 @@ __all__ = [
     "flatten_config",
     "forgetting_per_step",
     "group_runs",
+    "mean_drift",
     "mean_stderr_over_seeds",
     "per_task_metric",
     "seen_success_per_step",

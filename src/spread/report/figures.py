@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from spread.report.aggregate import (  # noqa: E402
+    DRIFT_MODALITIES,
     PAPER_METHOD_ORDER,
     ReportGroup,
     Variant,
@@ -33,7 +34,6 @@ from spread.report.paired import PairedComparison  # noqa: E402
 from spread.report.tables import ablation_row_label  # noqa: E402
 from spread.results import METRIC_NAMES, RunResult  # noqa: E402
 
-DRIFT_MODALITIES = ("agentview", "eye_in_hand", "language", "joint", "gripper")
 MODALITY_NAMES = {
     "agentview": "AgentView camera",
     "eye_in_hand": "Eye-in-hand camera",

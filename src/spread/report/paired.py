@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spread.report.aggregate import RUN_QUANTITIES, ReportGroup, method_sort_key
+from spread.report.aggregate import DRIFT_MODALITIES, RUN_QUANTITIES, ReportGroup, mean_drift, method_sort_key
 from spread.report.first_stages import _first_stage, _training_config
 from spread.results import RunResult
 
@@ -31,6 +31,8 @@ PAIRED_QUANTITIES: dict[str, tuple[str, float]] = {
     "final": ("final success", 100.0),
     "fresh": ("fresh tasks", 1.0),
 }
+# and each modality's mean drift over task changes, in its own table (lower: its features moved less)
+DRIFT_QUANTITIES: dict[str, str] = {f"drift_{m}": m for m in DRIFT_MODALITIES}
 EXACT_UP_TO = 16  # blocks: 2^16 sign assignments are enumerated; beyond, SAMPLED_FLIPS are drawn
 SAMPLED_FLIPS = 200_000
 
@@ -133,6 +135,8 @@ def block_of(run: RunResult) -> str:
 
 
 def _value(run: RunResult, quantity: str) -> float | None:
+    if quantity in DRIFT_QUANTITIES:
+        return mean_drift(DRIFT_QUANTITIES[quantity])(run)
     if quantity in RUN_QUANTITIES:
         return RUN_QUANTITIES[quantity](run)
     value = run.metrics.get(quantity)
@@ -158,7 +162,10 @@ def paired_comparisons(group: ReportGroup) -> list[PairedComparison]:
             continue
         shared.sort(key=lambda block: by_block[block][a][1])
         comparison = PairedComparison(a, b, [by_block[block][a][1] for block in shared])
-        for quantity, (_, scale) in PAIRED_QUANTITIES.items():
+        scales = {q: scale for q, (_, scale) in PAIRED_QUANTITIES.items()} | dict.fromkeys(
+            DRIFT_QUANTITIES, 1.0
+        )
+        for quantity, scale in scales.items():
             runs = [(by_block[block][a][0], by_block[block][b][0]) for block in shared]
             pairs = [(_value(run_a, quantity), _value(run_b, quantity)) for run_a, run_b in runs]
             if all(x is not None and y is not None for x, y in pairs):
@@ -197,6 +204,33 @@ def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
             cells.append(f"{stat.mean:+.1f} [{low:+.1f}, {high:+.1f}]")
         auc = c.stats.get("auc")
         cells.append("–" if auc is None else f"{auc.p:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""] + _drift_markdown(comparisons)
+
+
+def _drift_markdown(comparisons: list[PairedComparison]) -> list[str]:
+    """Each modality's drift difference per comparison, where both methods recorded drift."""
+    rows = [c for c in comparisons if any(q in c.stats for q in DRIFT_QUANTITIES)]
+    if not rows:
+        return []
+    header = ["comparison", "blocks"] + [f"{m} drift" for m in DRIFT_MODALITIES]
+    lines = [
+        "Drift per modality (the mean over task changes of the distance between consecutive policies'"
+        " features on the fixed probe batch): mean difference [95 % t-interval] over the blocks;"
+        " negative is the first method's features moving less.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for c in rows:
+        cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
+        for quantity in DRIFT_QUANTITIES:
+            stat = c.stats.get(quantity)
+            cells.append(
+                "–"
+                if stat is None
+                else f"{stat.mean:+.2f} [{stat.interval[0]:+.2f}, {stat.interval[1]:+.2f}]"
+            )
         lines.append("| " + " | ".join(cells) + " |")
     return lines + [""]
 
