@@ -37,12 +37,12 @@ import torch
 from spread.benchmarks.base import ACTION_DIM, OBS_KEYS
 from spread.data.hdf5 import is_image_key
 from spread.evaluation.rollout import POLICY_STREAM, episode_seed
-from spread.models.policy import eval_mode
 
 
 @contextlib.contextmanager
 def _eval_calls(policy):
-    """A policy that is no torch module but has ``eval``/``train`` (or neither): called as such."""
+    """Eval mode for a policy without ``eval_mode()`` (``ResNetTPolicy``'s, which restores each
+    module's own mode): its ``eval()``, then ``train()`` if it was training."""
     was_training = getattr(policy, "training", False)
     if hasattr(policy, "eval"):
         policy.eval()
@@ -114,8 +114,7 @@ class PolicyRunner:
         episodes = [int(e) for e in obs_batch.get("episode", range(n))]
         init_states = [int(i) for i in obs_batch.get("init_state", episodes)]
         steps = obs_batch.get("step")
-        in_eval = eval_mode if isinstance(self.policy, torch.nn.Module) else _eval_calls
-        with in_eval(self.policy):
+        with self.policy.eval_mode() if hasattr(self.policy, "eval_mode") else _eval_calls(self.policy):
             with torch.no_grad():
                 if self.caches_tokens:
                     frames = self.make_batch([[row] for row in self._rows(obs_batch, n)])

@@ -366,6 +366,11 @@ class ResNetTPolicy(StandAlonePolicy, nn.Module):
         dist = self.head(self.temporal(tokens))
         return PolicyOutput(dist, {name: tokens[name] for name in MODALITIES})
 
+    def eval_mode(self):
+        """``with policy.eval_mode():`` every module in eval mode, each one's own mode after
+        (what ``PolicyRunner`` acts in; the module-level ``eval_mode``)."""
+        return eval_mode(self)
+
     @torch.no_grad()
     def act_from_tokens(
         self, tokens: Mapping[str, torch.Tensor], generator: Generators = None
