@@ -309,3 +309,44 @@ def test_demos_are_recorded_one_process_per_task_on_the_free_cores(tmp_path: Pat
     monkeypatch.setattr(sweep, "usable_cores", lambda: 1)
     sweep.prepare_demos([spec], tmp_path, log=lambda message: None)
     assert calls[-1]["workers"] == 0  # one core: in this process, without spawning
+
+
+def run_in_worker(spec: RunSpec, out: Path, force: bool) -> dict:
+    """A run function for the processes backend (importable by name in a spawned worker): notes its
+    process and torch threads in the results it writes; fails on seed 1."""
+    import os
+    import time
+
+    import torch
+
+    if spec.seed == 1:
+        raise RuntimeError(f"boom in {spec.name}")
+    time.sleep(1.0)  # long enough that the second worker takes the next run
+    results = fake_results(spec)
+    results["config"]["process"] = {"pid": os.getpid(), "threads": torch.get_num_threads()}
+    (spec.run_dir(out) / "results.json").write_text(json.dumps(results))
+    return results
+
+
+def test_processes_backend_runs_each_in_a_one_thread_worker_and_isolates_failures(tmp_path: Path) -> None:
+    import os
+
+    specs = grid(algos=["er"], seeds=[0, 1, 2])
+    lines = []
+    result = run_sweep(
+        specs, tmp_path, backend="processes", workers=2, run_fn=run_in_worker, log=lines.append, report=False
+    )
+    assert result.count("complete") == 2 and result.count("failed") == 1
+    assert "boom in" in result.failed[0].error and "sweep: 2 processes of 1 torch thread each" in lines
+    processes = [
+        json.loads((spec.run_dir(tmp_path) / "results.json").read_text())["config"]["process"]
+        for spec in specs
+        if spec.seed != 1
+    ]
+    assert all(p["threads"] == 1 for p in processes) and os.getpid() not in {p["pid"] for p in processes}
+    again = run_sweep(
+        specs, tmp_path, backend="processes", workers=2, run_fn=run_in_worker, log=quiet, report=False
+    )
+    assert again.count("skipped") == 2 and again.count("failed") == 1  # finished runs are not redone
+    with pytest.raises(SweepError, match="workers=-1"):
+        run_sweep(specs, tmp_path, backend="processes", workers=-1, run_fn=run_in_worker, log=quiet)

@@ -478,6 +478,45 @@ def run_sequential(specs, out, force=False, run_fn: RunFn = train_run, log=print
     return result
 
 
+def run_processes(
+    specs, out, force=False, run_fn: RunFn = train_run, log=print, workers: int = 0
+) -> SweepResult:
+    """The grid in ``workers`` processes of this machine (default: one per core), each run at one
+    torch thread: on the 2-core machine two 1-thread runs train 1.9-2.0x as many steps as one run
+    at two threads, which gives 0.95-1.4x (benchmarks/bench_threads.py). Runs that share a first
+    stage wait for the one that trains it (spread/training/first_stage.py)."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    todo, known = plan(specs, out, force)
+    result = SweepResult(outcomes=list(known))
+    _log_plan(log, specs, todo, known)
+    if not todo:
+        return result
+    workers = min(len(todo), workers or usable_cores())
+    log(f"sweep: {workers} processes of 1 torch thread each")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        pending = {pool.submit(_execute, spec, Path(out).resolve(), force, run_fn, 1): spec for spec in todo}
+        done = 0
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                spec = pending.pop(future)
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool as err:  # a worker died (killed, out of memory): its run failed
+                    outcome = Outcome(spec, "failed", error=f"its worker process died: {err}")
+                done += 1
+                result.outcomes.append(outcome)
+                _log_outcome(log, outcome, done, len(todo))
+    finally:
+        # a stop the user asked for ends the sweep: queued runs are dropped, running ones checkpoint
+        pool.shutdown(wait=True, cancel_futures=True)
+    return result
+
+
 def run_ray(
     specs,
     out,
@@ -540,6 +579,9 @@ def ray_available() -> bool:
     return True
 
 
+BACKENDS = ("ray", "processes", "sequential")
+
+
 def run_sweep(
     specs: list[RunSpec],
     out: Path | str,
@@ -549,17 +591,21 @@ def run_sweep(
     report: bool = True,
     log=print,
     prepare: bool | None = None,
+    workers: int = 0,
     **ray_options,
 ) -> SweepResult:
     """Run the grid with the chosen backend ("auto" = Ray when installed), then the report.
 
-    ``prepare`` records the demonstrations first (default: when ``run_fn`` is the trainer).
+    ``prepare`` records the demonstrations first (default: when ``run_fn`` is the trainer);
+    ``workers``: the processes of the "processes" backend (0 = one per core).
     """
     out = Path(out)
     if backend == "auto":
         backend = "ray" if ray_available() else "sequential"
-    if backend not in ("ray", "sequential"):
-        raise SweepError(f"unknown backend {backend!r}; choose from auto, ray, sequential")
+    if backend not in BACKENDS:
+        raise SweepError(f"unknown backend {backend!r}; choose from auto, {', '.join(BACKENDS)}")
+    if workers < 0:
+        raise SweepError(f"workers={workers}: give a number of processes, or 0 for one per core")
     if backend == "ray" and not ray_available():
         raise SweepError('--backend ray needs Ray: pip install ".[ray]" (or use --backend sequential)')
     if prepare if prepare is not None else run_fn is train_run:
@@ -568,6 +614,8 @@ def run_sweep(
             prepare_demos(todo, out, log)
     if backend == "ray":
         result = run_ray(specs, out, force, run_fn, log, **ray_options)
+    elif backend == "processes":
+        result = run_processes(specs, out, force, run_fn, log, workers)
     else:
         result = run_sequential(specs, out, force, run_fn, log)
     log(

@@ -1,4 +1,5 @@
-"""`spread sweep`: a grid of runs (benchmarks x methods x seeds x override sets), on Ray or in sequence."""
+"""`spread sweep`: a grid of runs (benchmarks x methods x seeds x override sets), on Ray, in processes
+here or in sequence."""
 
 from __future__ import annotations
 
@@ -7,7 +8,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from spread.sweep import SweepError, grid_from_settings, load_grid_file, ray_available, run_state, run_sweep
+from spread.sweep import (
+    BACKENDS,
+    SweepError,
+    grid_from_settings,
+    load_grid_file,
+    ray_available,
+    run_state,
+    run_sweep,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +38,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="an extra override set (space-separated); repeat for several; 'default' = no overrides",
     )
     parser.add_argument("--out", type=Path, default=Path("runs"), help="root folder of the run folders")
-    parser.add_argument("--backend", choices=("auto", "ray", "sequential"), default="auto")
+    parser.add_argument(
+        "--backend",
+        choices=("auto", *BACKENDS),
+        default="auto",
+        help="ray: a Ray cluster (auto picks it when Ray is installed); processes: --workers processes "
+        "here, 1 torch thread each; sequential: one run after another in this process",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=0, help="processes of --backend processes (default: one per core)"
+    )
     parser.add_argument("--address", help="address of an existing Ray cluster (default: start a local one)")
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs each Ray task declares")
     parser.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs each Ray task declares")
@@ -61,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{state:9s} {spec.run_dir(args.out)}  overrides: {' '.join(spec.overrides) or '-'}")
             return 0
         ray_options = {}
-        if args.backend != "sequential":
+        if args.backend in ("auto", "ray"):
             ray_options = {
                 "address": args.address,
                 "cpus_per_run": args.cpus_per_run,
@@ -71,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             print("sweep: Ray is not installed; running the grid in sequence", file=sys.stderr)
             ray_options = {}
         result = run_sweep(specs, args.out, backend=args.backend, force=args.force, report=not args.no_report,
-                           **ray_options)  # fmt: skip
+                           workers=args.workers, **ray_options)  # fmt: skip
     except SweepError as err:
         if debug_enabled():
             raise
