@@ -21,19 +21,28 @@ def _headless(monkeypatch) -> None:
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
 
 
-def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, capsys) -> None:
+def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, capsys, monkeypatch) -> None:
+    import spread.commands.quickstart as demo
+    from spread.sweep import usable_cores
+
+    monkeypatch.setattr(demo, "busy_cores", lambda: 0.0)  # every core free: the runs go to processes
     out, data = tmp_path / "demo", tmp_path / "data"
     assert main(["quickstart", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
     printed = capsys.readouterr().out
+    if usable_cores() > 1:
+        assert f"{min(usable_cores(), 3)} processes of 1 torch thread each" in printed
     assert "Table I" in printed and "preset smoke" in printed
     lines = printed.splitlines()
+    shared = []
     for algo in DEMO_ALGOS:
         assert any(line.startswith(f"{method_name(algo)} ") for line in lines)  # the plain-text table
         results = out / "runs" / DEMO_BENCHMARK / algo / "seed0" / "results.json"
         results = json.loads(results.read_text())
         assert results["status"] == "complete"
-        # the first method trains the first stage; the others load it (spread/training/first_stage.py)
-        assert results.get("first_stage_shared", False) is (algo != DEMO_ALGOS[0])
+        shared.append(results.get("first_stage_shared", False))
+    # one run trains the first stage (the first, or in parallel processes whichever takes its key
+    # first); the others load it (spread/training/first_stage.py)
+    assert sorted(shared) == [False, True, True]
     demo_files = sorted((data / demo_cache_name(DEMO_BENCHMARK, 32)).glob("*.hdf5"))
     assert len(demo_files) == 2  # the smoke preset learns 2 tasks
     assert (out / "report" / "report.md").is_file()
@@ -105,6 +114,14 @@ def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     assert estimate == pytest.approx(demo.OVERHEAD * train + demo.RECORD_S_PER_DEMO * 2 * 50 / 2)
     out, err = capsys.readouterr()
     assert f"about {estimate / 60:.0f} min" in out and "spread 0.07 s" in out and not err
+    # in 2 processes, in the demo's order: Sequential's second stage then ER's in one, SPREAD's in the other
+    ordered = sorted(specs, key=lambda spec: demo.RUN_ORDER.index(spec.algo))
+    overlapped = demo.announce_estimate(ordered, tmp_path / "no_demos", workers=2)
+    later = max(5 * 0.032 + 5 * 0.064, 5 * (0.064 + 0.01))
+    assert overlapped == pytest.approx(
+        demo.OVERHEAD * steps * (25 * 0.032 + later) + demo.RECORD_S_PER_DEMO * 2 * 50 / 2
+    )
+    capsys.readouterr()
     monkeypatch.setattr(demo, "step_seconds", lambda cfg, batch_size, teacher: 1.0)
     demo.announce_estimate(specs, tmp_path / "no_demos")
     assert "warning: that is more than the 15 minutes" in capsys.readouterr().err

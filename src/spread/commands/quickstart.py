@@ -17,6 +17,9 @@ from pathlib import Path
 
 DEMO_BENCHMARK = "tabletop_goal"
 DEMO_ALGOS = ("sequential", "er", "spread")
+# the order the runs start in: SPREAD, the costliest, in the second process while Sequential (which
+# trains the shared first stage, or waits for it) and then ER take the first
+RUN_ORDER = ("sequential", "spread", "er")
 
 # The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ
 # up to 2x in speed), 10 on the one it was sized on. It keeps `quick`'s model and learning rate
@@ -93,10 +96,13 @@ def run(args: argparse.Namespace) -> int:
         RunSpec(args.benchmark, algo, args.seed, args.preset, overrides, demo_root=data_root)
         for algo in DEMO_ALGOS
     ]
-    threads = training_threads()
+    free = training_threads()
+    # one run per free core at 1 thread each: two such runs train ~2x the steps of one at 2 threads
+    # (benchmarks/bench_threads.py); on one free core, one run after another
+    workers = min(free, len(specs))
     import torch
 
-    torch.set_num_threads(threads)  # the trainer keeps it (device.num_threads=0 = leave torch's setting)
+    torch.set_num_threads(free if workers == 1 else 1)  # the trainer keeps it (device.num_threads=0)
     start = time.perf_counter()
     print(
         f"spread quickstart: {', '.join(DEMO_ALGOS)} on {args.benchmark} "
@@ -105,19 +111,32 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.preset == "quick":
         print(f"  budget: at most {DEMO_BUDGET_MINUTES} min on an idle 2-core CPU; finished steps are reused")
-    print(f"  torch threads: {threads} (cores left free by other work)")
+    if workers > 1:
+        print(f"  {workers} processes of 1 torch thread each (cores left free by other work)")
+    else:
+        print(f"  torch threads: {free} (cores left free by other work)")
+    specs = sorted(specs, key=lambda spec: RUN_ORDER.index(spec.algo))
     if args.preset == "quick":
-        announce_estimate(specs, Path(data_root))
+        announce_estimate(specs, Path(data_root), workers)
     try:
         result = run_sweep(
-            specs, out / "runs", backend="sequential", force=args.force, report=False, log=_log(start)
+            specs,
+            out / "runs",
+            backend="processes" if workers > 1 else "sequential",
+            workers=workers,
+            force=args.force,
+            report=False,
+            log=_log(start),
         )
     except SweepError as err:
         if debug_enabled():
             raise
         print(f"spread quickstart: error: {err}", file=sys.stderr)
         return 2
-    finished = [o.spec.run_dir(out / "runs") for o in result.outcomes if o.state != "failed"]
+    done = sorted(
+        (o for o in result.outcomes if o.state != "failed"), key=lambda o: DEMO_ALGOS.index(o.spec.algo)
+    )
+    finished = [o.spec.run_dir(out / "runs") for o in done]  # the paper's order: SPREAD last
     if not finished:
         print("spread quickstart: every run failed; see the errors above", file=sys.stderr)
         return 1
@@ -153,9 +172,9 @@ def closing_lines(run_dirs: list[Path], videos: Path) -> str:
     return "\n".join(lines)
 
 
-def announce_estimate(specs, data_root: Path) -> float:
+def announce_estimate(specs, data_root: Path, workers: int = 1) -> float:
     """Print how long the demo should take here (and warn past its budget); return the seconds."""
-    estimate, step_s = estimate_seconds(specs, record=not _demos_exist(data_root))
+    estimate, step_s = estimate_seconds(specs, record=not _demos_exist(data_root), workers=workers)
     steps = ", ".join(f"{algo} {t:.2f} s" for algo, t in step_s.items())
     print(f"  estimate on this machine: about {estimate / 60:.0f} min (a training step: {steps})")
     if estimate > DEMO_BUDGET_MINUTES * 60:
@@ -196,13 +215,17 @@ def input_dims(benchmark: str, text_encoder: str) -> tuple[int, int, int]:
     return int(joint), int(gripper), int(get_text_encoder(text_encoder).dim)
 
 
-def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
-    """The demo's wall time here: its schedule's steps times a measured step, plus overheads."""
+def estimate_seconds(specs, record: bool, workers: int = 1) -> tuple[float, dict[str, float]]:
+    """The demo's wall time here: its schedule's steps times a measured step, plus overheads.
+
+    With ``workers`` processes the runs after the shared first stage overlap: each starts, in the
+    order of ``specs``, in the process that frees first.
+    """
     from spread.algos import build_method
     from spread.sweep import usable_cores
     from spread.training import resolve_config
 
-    total, step_s, first_stage_trained = 0.0, {}, False
+    first_stage, later_stages, record_s, step_s, first_stage_trained = 0.0, [], 0.0, {}, False
     for spec in specs:
         cfg = resolve_config(spec.benchmark, spec.algo, spec.seed, spec.preset, list(spec.overrides))
         shares = build_method(cfg.algo).shares_first_stage  # the sweep trains a shared first stage once
@@ -217,14 +240,15 @@ def estimate_seconds(specs, record: bool) -> tuple[float, dict[str, float]]:
         steps_per_pass = -(-cfg.data.n_demos * WINDOWS_PER_DEMO[spec.benchmark] // cfg.train.batch_size)
         n_tasks = cfg.protocol.n_tasks
         first_epochs = cfg.train.first_stage_epochs or cfg.train.n_epochs
-        train = steps_per_pass * (
-            first_epochs * first * train_first + (n_tasks - 1) * cfg.train.n_epochs * later
-        )
-        total += OVERHEAD * train
+        first_stage += OVERHEAD * steps_per_pass * first_epochs * first * train_first
+        later_stages.append(OVERHEAD * steps_per_pass * (n_tasks - 1) * cfg.train.n_epochs * later)
         if record and spec is specs[0]:
             # the sweep records one task per process on the free cores
-            total += RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks / min(n_tasks, usable_cores())
-    return total, step_s
+            record_s = RECORD_S_PER_DEMO * cfg.data.n_demos * n_tasks / min(n_tasks, usable_cores())
+    free_at = [0.0] * max(1, workers)
+    for seconds in later_stages:
+        free_at[free_at.index(min(free_at))] += seconds
+    return record_s + first_stage + max(free_at), step_s
 
 
 def training_threads() -> int:
