@@ -190,18 +190,10 @@ def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
         " over the blocks (metrics in points, fresh tasks in tasks), and the two-sided sign-flip"
         " p-value of the AUC difference.",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        *_table_head(header),
     ]
     for c in comparisons:
-        cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
-        for quantity in PAIRED_QUANTITIES:
-            stat = c.stats.get(quantity)
-            if stat is None:
-                cells.append("–")
-                continue
-            low, high = stat.interval
-            cells.append(f"{stat.mean:+.1f} [{low:+.1f}, {high:+.1f}]")
+        cells = _row_cells(c, PAIRED_QUANTITIES, digits=1)
         auc = c.stats.get("auc")
         cells.append("–" if auc is None else f"{auc.p:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
@@ -219,20 +211,28 @@ def _drift_markdown(comparisons: list[PairedComparison]) -> list[str]:
         " features on the fixed probe batch): mean difference [95 % t-interval] over the blocks;"
         " negative is the first method's features moving less.",
         "",
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
+        *_table_head(header),
     ]
     for c in rows:
-        cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
-        for quantity in DRIFT_QUANTITIES:
-            stat = c.stats.get(quantity)
-            cells.append(
-                "–"
-                if stat is None
-                else f"{stat.mean:+.2f} [{stat.interval[0]:+.2f}, {stat.interval[1]:+.2f}]"
-            )
-        lines.append("| " + " | ".join(cells) + " |")
+        lines.append("| " + " | ".join(_row_cells(c, DRIFT_QUANTITIES, digits=2)) + " |")
     return lines + [""]
+
+
+def _table_head(header: list[str]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+
+def _row_cells(c: PairedComparison, quantities, digits: int) -> list[str]:
+    """The comparison, its block count, and each quantity's mean [95 % interval] ("–" where absent)."""
+    cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
+    for quantity in quantities:
+        stat = c.stats.get(quantity)
+        if stat is None:
+            cells.append("–")
+            continue
+        low, high = stat.interval
+        cells.append(f"{stat.mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]")
+    return cells
 
 
 def paired_summary(comparisons: list[PairedComparison]) -> list[dict]:
