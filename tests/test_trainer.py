@@ -411,3 +411,19 @@ def test_the_trainers_step_learns_a_batch(tmp_path, demo_dir):
         terms, total = trainer.train_step(batch, optimizer, schedule, guard, check=True, epoch=epoch)
     assert set(terms) == {"bc"} and torch.equal(total, terms["bc"])
     assert bc_loss() < before - 1.0
+
+
+def test_first_stage_threads_hold_while_the_first_stage_trains_only(tmp_path, demo_dir, monkeypatch):
+    """spread quickstart trains its shared first stage on every free core, the rest at one thread."""
+    seen = []
+    learn = Trainer._learn_stage
+
+    def recording(self, stage, *args):
+        best = learn(self, stage, *args)
+        seen.append((stage, torch.get_num_threads()))
+        return best
+
+    monkeypatch.setattr(Trainer, "_learn_stage", recording)
+    smoke("er", tmp_path / "r", demo_dir, "device.num_threads=1", first_stage_threads=2)
+    assert seen == [(0, 2), (1, 1)]
+    assert torch.get_num_threads() == 1

@@ -355,8 +355,9 @@ def trainer_overrides(spec: RunSpec, out: Path) -> tuple[str, ...]:
     return kept + (f"data.demo_dir={demo_dir_for(spec, out)}",)
 
 
-def train_run(spec: RunSpec, out: Path, force: bool = False) -> Any:
-    """The default run function: the trainer, in this process (it resumes an interrupted run)."""
+def train_run(spec: RunSpec, out: Path, force: bool = False, first_stage_threads: int = 0) -> Any:
+    """The default run function: the trainer, in this process (it resumes an interrupted run);
+    ``first_stage_threads`` as the trainer's (bind it with functools.partial)."""
     from spread.training.trainer import run_training
 
     overrides = trainer_overrides(spec, out)
@@ -369,6 +370,7 @@ def train_run(spec: RunSpec, out: Path, force: bool = False) -> Any:
         overrides,
         force,
         first_stage_cache=out / FIRST_STAGE_CACHE,
+        first_stage_threads=first_stage_threads,
     )
 
 

@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from spread.cli import debug_enabled
     from spread.report import build_report
-    from spread.sweep import RunSpec, SweepError, run_sweep
+    from spread.sweep import RunSpec, SweepError, run_sweep, train_run
 
     if not args.benchmark.startswith("tabletop_"):
         print(
@@ -98,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     ]
     free = training_threads()
     # one run per free core at 1 thread each: two such runs train ~2x the steps of one at 2 threads
-    # (benchmarks/bench_threads.py); on one free core, one run after another
+    # (benchmarks/bench_threads.py); on one free core, one run after another. The shared first stage,
+    # which the other runs wait for, trains on every free core (212-243 s against 277 at 1 thread)
     workers = min(free, len(specs))
     import torch
 
@@ -117,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  torch threads: {free} (cores left free by other work)")
     specs = sorted(specs, key=lambda spec: RUN_ORDER.index(spec.algo))
     if args.preset == "quick":
-        announce_estimate(specs, Path(data_root), workers)
+        announce_estimate(specs, Path(data_root), workers, first_stage_threads=free)
     try:
         result = run_sweep(
             specs,
@@ -125,8 +126,10 @@ def run(args: argparse.Namespace) -> int:
             backend="processes" if workers > 1 else "sequential",
             workers=workers,
             force=args.force,
+            run_fn=functools.partial(train_run, first_stage_threads=free),
             report=False,
             log=_log(start),
+            prepare=True,
         )
     except SweepError as err:
         if debug_enabled():
@@ -172,9 +175,11 @@ def closing_lines(run_dirs: list[Path], videos: Path) -> str:
     return "\n".join(lines)
 
 
-def announce_estimate(specs, data_root: Path, workers: int = 1) -> float:
+def announce_estimate(specs, data_root: Path, workers: int = 1, first_stage_threads: int = 0) -> float:
     """Print how long the demo should take here (and warn past its budget); return the seconds."""
-    estimate, step_s = estimate_seconds(specs, record=not _demos_exist(data_root), workers=workers)
+    estimate, step_s = estimate_seconds(
+        specs, record=not _demos_exist(data_root), workers=workers, first_stage_threads=first_stage_threads
+    )
     steps = ", ".join(f"{algo} {t:.2f} s" for algo, t in step_s.items())
     print(f"  estimate on this machine: about {estimate / 60:.0f} min (a training step: {steps})")
     if estimate > DEMO_BUDGET_MINUTES * 60:
@@ -215,15 +220,19 @@ def input_dims(benchmark: str, text_encoder: str) -> tuple[int, int, int]:
     return int(joint), int(gripper), int(get_text_encoder(text_encoder).dim)
 
 
-def estimate_seconds(specs, record: bool, workers: int = 1) -> tuple[float, dict[str, float]]:
+def estimate_seconds(
+    specs, record: bool, workers: int = 1, first_stage_threads: int = 0
+) -> tuple[float, dict[str, float]]:
     """The demo's wall time here: its schedule's steps times a measured step, plus overheads.
 
-    With ``workers`` processes the runs after the shared first stage overlap: each starts, in the
-    order of ``specs``, in the process that frees first.
+    The shared first stage's steps are timed at ``first_stage_threads`` (0: as now). With
+    ``workers`` processes the runs after it overlap: each starts, in the order of ``specs``, in the
+    process that frees first.
     """
     from spread.algos import build_method
     from spread.sweep import usable_cores
     from spread.training import resolve_config
+    from spread.training.runtime import torch_threads
 
     first_stage, later_stages, record_s, step_s, first_stage_trained = 0.0, [], 0.0, {}, False
     for spec in specs:
@@ -232,7 +241,8 @@ def estimate_seconds(specs, record: bool, workers: int = 1) -> tuple[float, dict
         train_first = not (shares and first_stage_trained)
         first_stage_trained |= shares
         replay = spec.algo != "sequential"
-        first = step_seconds(cfg, cfg.train.batch_size, teacher=False)
+        with torch_threads(first_stage_threads):
+            first = step_seconds(cfg, cfg.train.batch_size, teacher=False) if train_first else 0.0
         later = step_seconds(
             cfg, cfg.train.batch_size + (cfg.algo.replay_batch_size if replay else 0), spec.algo == "spread"
         )

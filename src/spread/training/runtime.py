@@ -20,6 +20,18 @@ def resolve_device(cfg: RunConfig) -> torch.device:
     return torch.device(wanted)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's CPU threads at ``n`` (0: unchanged) inside the context, as they were after it."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def autocast_context(cfg: RunConfig, device: torch.device):
     use_bf16 = cfg.device.amp == "bf16" or (cfg.device.amp == "auto" and device.type == "cuda")
     if use_bf16:

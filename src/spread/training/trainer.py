@@ -64,7 +64,7 @@ from spread.training.guards import FiniteGuard, StopAtStep, TrainingInterrupted
 from spread.training.run_folder import prepare_run_folder
 from spread.training.run_lock import RunLock
 from spread.training.run_logging import RunLogger
-from spread.training.runtime import autocast_context, resolve_device, versions
+from spread.training.runtime import autocast_context, resolve_device, torch_threads, versions
 from spread.training.schedule import TaskSchedule, is_eval_epoch
 from spread.training.seeding import (
     eval_init_ids,
@@ -160,8 +160,11 @@ class Trainer:
         out: str | os.PathLike,
         force: bool = False,
         first_stage_cache: str | os.PathLike | None = None,
+        first_stage_threads: int = 0,
     ):
-        """``first_stage_cache``: a folder where runs share their first stage (first_stage.py)."""
+        """``first_stage_cache``: a folder where runs share their first stage (first_stage.py);
+        ``first_stage_threads``: torch's CPU threads while this run trains that stage, for the
+        runs that wait on it (0: as the rest of the run). How fast, not what it learns: not config."""
         from spread.benchmarks import get_benchmark
 
         self.cfg, self.out = cfg, Path(out)
@@ -188,6 +191,7 @@ class Trainer:
         shared = first_stage_cache is not None and self.method.shares_first_stage
         self.first_stages = FirstStageCache(first_stage_cache) if shared else None
         self._first_stage_hold = contextlib.ExitStack()  # the first stage's lock while it trains
+        self.first_stage_threads = first_stage_threads
 
     # -- setup ------------------------------------------------------------------------------
     def _check_init_states(self) -> None:
@@ -497,7 +501,11 @@ class Trainer:
     def make_optimizer(self, n_epochs: int, fresh_policy: bool = False):
         """A stage's AdamW and its lr schedule over ``n_epochs`` (warm-up unless a fresh first policy)."""
         t = self.cfg.train
-        optimizer = torch.optim.AdamW(self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        # foreach: the update in a few multi-tensor ops, as torch already does on CUDA; on the CPU the
+        # same numbers bit for bit as its per-parameter loop, ~2 ms a step sooner (benchmarks/bench_step.py)
+        optimizer = torch.optim.AdamW(
+            self.policy.parameters(), lr=t.lr, weight_decay=t.weight_decay, foreach=True
+        )
         warmup = 0 if (fresh_policy and not t.warmup_first_stage) else t.warmup_steps
         return optimizer, TaskSchedule(optimizer, n_epochs, t.lr, t.lr_min, warmup)
 
@@ -661,6 +669,16 @@ class Trainer:
         # resumed too: hold the key (a parallel run waits) or take the stage another run finished
         if stage == 0 and self._load_first_stage():
             return
+        with torch_threads(self.first_stage_threads if stage == 0 else 0):
+            best = self._learn_stage(stage, n_epochs, optimizer, schedule, progress, state)
+        if stage == 0:
+            self._save_first_stage(best.state, best.epoch)
+        self._end_stage(stage, best.state, best.epoch)
+        self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
+
+    def _learn_stage(self, stage, n_epochs, optimizer, schedule, progress, state) -> Selection:
+        """The stage's epoch-0 evaluation (or its resumed state) and its epochs: the kept policy."""
+        cfg = self.cfg
         if progress is None or progress["epoch"] < 0:
             self.logger.scalar("progress/stage", stage, self.ctx.step)
             self.method.start_task(self.ctx)
@@ -678,11 +696,7 @@ class Trainer:
             best = Selection(progress["best_score"], progress["best_epoch"], best_state)
             first_epoch = progress["epoch"] + 1
             partial = progress.get("partial")  # an epoch a signal interrupted
-        best = self._train_phase(stage, n_epochs, optimizer, schedule, best, first_epoch, partial)
-        if stage == 0:
-            self._save_first_stage(best.state, best.epoch)
-        self._end_stage(stage, best.state, best.epoch)
-        self.results["timings"]["stages"].append(time.perf_counter() - stage_start)
+        return self._train_phase(stage, n_epochs, optimizer, schedule, best, first_epoch, partial)
 
     # -- the first stage shared between methods (first_stage.py) --------------------------------
     @functools.cached_property  # hashed once: the key is asked before the first stage and after it
@@ -910,7 +924,9 @@ def run_training(
     overrides=(),
     force: bool = False,
     first_stage_cache: str | os.PathLike | None = None,
+    first_stage_threads: int = 0,
 ) -> dict:
     """Train ``algo`` on ``benchmark`` into ``out`` (resuming if it holds this run); return the results."""
     cfg = resolve_config(benchmark, algo, seed, preset, overrides)
-    return Trainer(cfg, out, force=force, first_stage_cache=first_stage_cache).run()
+    trainer = Trainer(cfg, out, force, first_stage_cache, first_stage_threads)
+    return trainer.run()
