@@ -22,9 +22,9 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 RUN_ORDER = ("sequential", "spread", "er")
 
 # The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ
-# up to 2x in speed), 10 on the one it was sized on. It keeps `quick`'s model and learning rate
-# (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2 tasks of tabletop_goal ("put the
-# red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
+# up to 2x in speed), 10 on the one it was sized on (measured 7.9-8.4, docs/report.md). It keeps
+# `quick`'s model and learning rate (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2
+# tasks of tabletop_goal ("put the red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
 # overwrites and replay keeps) from 50 demonstrations each: 25 passes for the first task (`quick`'s
 # own; 10 learnt it to 1 of 5 episodes), trained once and shared by the three methods
 # (spread/training/first_stage.py), 5 for the second, each evaluated at its start and end on 10
@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset",
         choices=sorted(DEMO_OVERRIDES),
         default="quick",
-        help="quick: the comparison (10 minutes here, 15 at most); smoke: seconds, a check of every stage",
+        help="quick: the comparison (8 minutes on a 2-core CPU); smoke: seconds, a check of every stage",
     )
     parser.add_argument("--benchmark", default=DEMO_BENCHMARK, help="an embedded benchmark (tabletop_*)")
     parser.add_argument("--seed", type=int, default=0)
