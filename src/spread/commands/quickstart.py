@@ -21,14 +21,15 @@ DEMO_ALGOS = ("sequential", "er", "spread")
 # trains the shared first stage, or waits for it) and then ER take the first
 RUN_ORDER = ("sequential", "spread", "er")
 
-# The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ
-# up to 2x in speed), 10 on the one it was sized on (measured 7.9-8.4, docs/report.md). It keeps
+# The budget: at most 15 minutes on any 2-core CPU machine of this project's kind (they differ up
+# to 2x in speed), 10 on the one it was sized on (measured 7.9-8.4, docs/report.md). It keeps
 # `quick`'s model and learning rate (small policy, 32 px, L = 4, lr 3e-3) and learns the first 2
-# tasks of tabletop_goal ("put the red cube in the basket", then "... on the plate": one object, a new goal, which Sequential
-# overwrites and replay keeps) from 50 demonstrations each: 25 passes for the first task (`quick`'s
-# own; 10 learnt it to 1 of 5 episodes), trained once and shared by the three methods
-# (spread/training/first_stage.py), 5 for the second, each evaluated at its start and end on 10
-# episodes of at most 150 steps in 5 worker processes. Measured: docs/report.md.
+# tasks of tabletop_goal ("put the red cube in the basket", then "... on the plate": one object, a
+# new goal, which Sequential overwrites and replay keeps) from 50 demonstrations each: 25 passes
+# for the first task (`quick`'s own; 10 learnt it to 1 of 5 episodes), trained once and shared by
+# the three methods (spread/training/first_stage.py), 5 for the second, each evaluated at its
+# start and end on 10 episodes of at most 150 steps in 5 worker processes. Measured:
+# docs/report.md.
 DEMO_BUDGET_MINUTES = 15
 # For the estimate printed at the start: training windows per demonstration at L = 4 (the mean of
 # the first two tasks' 50 demonstrations), the share that augmentation, evaluation, data loading
