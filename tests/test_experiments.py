@@ -668,6 +668,14 @@ def test_paired37_runs_the_preregistered_blocks(tmp_path, phases, expected):
     assert all(suites in s and "--preset long" in s for s in sweeps)
 
 
+def test_skills40_runs_lotus_and_buds_at_a_paired_block_s_seed(tmp_path):
+    """Issue 40's runs: one `long` LOTUS and one BUDS run on tabletop_object, at the seed of the
+    paired experiment's tabletop_object block (10), so they sit beside its ER and SPREAD."""
+    sweeps = _recorded_sweeps(tmp_path, "skills40.sh")
+    assert sorted(s.split("--algos ")[1].split()[0] for s in sweeps) == ["buds", "lotus"]
+    assert all("--benchmarks tabletop_object --seeds 10 --preset long" in s for s in sweeps)
+
+
 @pytest.mark.parametrize("script, variable, value, message", [
     ("long_ablations.sh", "PHASES", "reference ranks", "unknown phase 'ranks'"),
     ("long_grid.sh", "PAIRS", "1 3", "unknown pair '3'"),
