@@ -65,6 +65,8 @@ class TrainContext:
     replay_start: int | None = None
     # set by the trainer: one pass of (augmented, policy-ready) batches of the current stage
     stage_batches: Callable[[], Any] | None = None
+    # set by the trainer: wraps an iterable in the run's progress bar (desc), or returns it as is
+    progress: Callable[[Any, str], Any] = lambda iterable, desc: iterable
 
 
 class Part:

@@ -180,8 +180,9 @@ class SkillHierarchy(Part):
         ]
         return float(np.mean(losses))
 
-    def train_skill(self, index: int, sources: list[TaskSegments], ctx: TrainContext) -> None:
-        """LOTUS's learn_one_skill: AdamW + cosine, keep the lowest training loss (epoch 0 included)."""
+    def train_skill(self, index: int, sources: list[TaskSegments], ctx: TrainContext, desc: str = "") -> None:
+        """LOTUS's learn_one_skill: AdamW + cosine, keep the lowest training loss (epoch 0 included);
+        its epochs in the run's progress bars as ``desc``."""
         c, skill = self.cfg, self.skills[index]
         seed = ctx.seed * 7919 + ctx.stage * 101 + index
         generator = torch.Generator().manual_seed(seed)
@@ -191,7 +192,7 @@ class SkillHierarchy(Part):
             optimizer, max(c.skill_epochs, 1), eta_min=c.skill_lr / 10
         )
         best_loss, best_state = self._eval_loss(skill, sources, index, ctx, seed), None
-        for epoch in range(1, c.skill_epochs + 1):
+        for epoch in ctx.progress(range(1, c.skill_epochs + 1), desc or f"skill {index}"):
             skill.train()
             for batch in self._skill_batches(sources, index, ctx, generator):
                 loss = self._skill_loss(skill, self._ready(batch, ctx, augmenter))
@@ -261,8 +262,8 @@ class SkillHierarchy(Part):
         while len(self.skills) < self.library.n_skills:
             self._new_skill(ctx)
         sources = [*self.stage_tasks, *self.replayed()]
-        for index in used:  # LOTUS's train_dataset_id: the skills the new task has data of
-            self.train_skill(index, sources, ctx)
+        for n, index in enumerate(used, 1):  # LOTUS's train_dataset_id: the skills the new task has data of
+            self.train_skill(index, sources, ctx, f"skill {index} ({n} of {len(used)})")
         self.generator = torch.Generator().manual_seed(ctx.seed * 31 + ctx.stage)
         self._prepare_meta(ctx)
         self.optimizer = torch.optim.AdamW(self.meta.parameters(), lr=self.cfg.meta_lr, weight_decay=1e-4)

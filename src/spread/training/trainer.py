@@ -275,6 +275,7 @@ class Trainer:
         probe = torch.randperm(len(probe_ds), generator=generator)[:PROBE_WINDOWS]
         self.probe_batch = to_policy_batch(probe_ds.gather(probe), self.device)
         self.logger = RunLogger(cfg, self.out)
+        self.ctx.progress = self.logger.progress
 
     def stage_dataset(self, stage: int) -> SequenceDataset:
         datasets = self.ctx.task_datasets[stage]
