@@ -110,9 +110,14 @@ def test_dinov2_features_on_a_small_random_model():
 
 
 @pytest.mark.parametrize("algo", ["lotus", "buds"])
-def test_smoke_run_end_to_end(algo, tmp_path):
+def test_smoke_run_end_to_end(algo, tmp_path, monkeypatch):
     from spread.training import run_training
+    from spread.training.run_logging import RunLogger
 
+    bars = []  # each skill's epochs are a progress bar of the run (minutes each at `long`)
+    progress = RunLogger.progress
+    record = lambda self, iterable, desc: bars.append(desc) or progress(self, iterable, desc)  # noqa: E731
+    monkeypatch.setattr(RunLogger, "progress", record)
     results = run_training(
         "tabletop_object", algo, 0, tmp_path / algo, "smoke",
         ["algo.skill_epochs=1", "algo.skill_steps_per_epoch=1", "device.num_threads=1",
@@ -121,6 +126,7 @@ def test_smoke_run_end_to_end(algo, tmp_path):
     assert results["status"] == "complete"
     assert results["success_matrix"][1][0] is not None
     assert {"lotus/skill_id", "lotus/subgoal", "lotus/kl"} <= set(results["losses"]["1"])
+    assert any(desc.startswith("skill ") and " of " in desc for desc in bars)
 
 
 def test_model_selection_keeps_the_meta_controller_of_the_epoch_it_selects(tmp_path, monkeypatch):
