@@ -1,12 +1,12 @@
-"""A training step's parts that are implementation, not method: AdamW's update and the conv layout.
+"""A training step's AdamW update: torch's CPU loop, ``foreach`` (the trainer's) and ``fused``.
 
 Times one step of the small ResNet-T (quickstart's shapes: 32 px, L = 4, batch 32, 1 thread) with
 AdamW's three CPU implementations (the per-parameter loop torch picks on the CPU by default, the
-multi-tensor ``foreach`` the trainer asks for, the ``fused`` kernel) and with the convolution
-weights in channels-last (NHWC) memory, all interleaved so machine load hits each alike. It also
-checks which of them keep the loop's numbers after 20 steps: the trainer takes only changes that
-keep them (goldens, shared first stages), so ``foreach`` is taken and ``fused`` is not; channels-last
-was tried and not taken (docs/report.md, "spread quickstart").
+multi-tensor ``foreach`` the trainer asks for, the ``fused`` kernel), interleaved so machine load
+hits each alike, and checks which keep the loop's numbers after 20 steps: the trainer takes only
+changes that keep them (goldens, shared first stages), so ``foreach`` is taken and ``fused`` is
+not. Channels-last convolution weights were tried too and are left out: under torch 2.13 they
+corrupt the heap in an ER run's backward pass (docs/report.md, "spread quickstart").
 
     python benchmarks/bench_optimizer.py [--threads 1] [--rounds 5]
 """
@@ -23,18 +23,15 @@ import torch
 from spread.models import PolicyConfig
 from spread.models.policy import ResNetTPolicy
 
-VARIANTS = {  # name: (AdamW keywords, channels-last weights)
-    "loop (torch's CPU default)": ({"foreach": False}, False),
-    "foreach (the trainer's)": ({"foreach": True}, False),
-    "fused": ({"fused": True}, False),
-    "foreach + channels-last": ({"foreach": True}, True),
+VARIANTS = {  # name: AdamW keywords
+    "loop (torch's CPU default)": {"foreach": False},
+    "foreach (the trainer's)": {"foreach": True},
+    "fused": {"fused": True},
 }
 
 
-def make_step(base: torch.nn.Module, options: dict, channels_last: bool, batch: dict, actions):
+def make_step(base: torch.nn.Module, options: dict, batch: dict, actions):
     policy = copy.deepcopy(base).train()
-    if channels_last:
-        policy.to(memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=3e-3, weight_decay=1e-4, **options)
 
     def step() -> tuple[float, float]:
@@ -72,14 +69,14 @@ def main() -> None:
 
     # the same numbers? 20 steps from one start with the same dropout draws
     weights = {}
-    for name, (options, channels_last) in VARIANTS.items():
+    for name, options in VARIANTS.items():
         torch.manual_seed(5)
-        policy, step = make_step(base, options, channels_last, batch, actions)
+        policy, step = make_step(base, options, batch, actions)
         for _ in range(20):
             step()
         weights[name] = torch.cat([p.detach().flatten() for p in policy.parameters()])
 
-    steps = {name: make_step(base, o, cl, batch, actions)[1] for name, (o, cl) in VARIANTS.items()}
+    steps = {name: make_step(base, options, batch, actions)[1] for name, options in VARIANTS.items()}
     times = {name: ([], []) for name in VARIANTS}
     for _ in range(args.rounds):
         for name, step in steps.items():
