@@ -276,6 +276,28 @@ def test_worker_processes_give_the_in_process_episodes(trained, spy, tmp_path):
         assert task["successes"] == trainer["successes"] and task["lengths"] == trainer["lengths"]
 
 
+def test_the_policy_runs_at_one_torch_thread_unless_told(trained, tmp_path, monkeypatch):
+    # torch's default (a thread per core) took 122 s instead of 15 beside two training runs
+    run_dir = trained[0]
+    seen = []
+    real = spread.evaluation.rollout.evaluate
+
+    def evaluate(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(spread.evaluation.rollout, "evaluate", evaluate)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for out, threads in (("a", []), ("b", ["--threads", "2"])):
+            args = ["--tasks", "0", *threads, "--out", str(tmp_path / out), "--no-progress"]
+            assert main(["eval", str(run_dir), *args]) == 0
+        assert seen == [1, 2]  # the default, then --threads 2
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.libero
 @pytest.mark.slow
 def test_a_tabletop_policy_is_refused_on_libero(trained, tmp_path, capsys):

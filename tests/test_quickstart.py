@@ -22,10 +22,10 @@ def _headless(monkeypatch) -> None:
 
 
 def test_demo_smoke_runs_every_stage_then_reuses_everything(tmp_path: Path, capsys, monkeypatch) -> None:
-    import spread.commands.quickstart as demo
-    from spread.sweep import usable_cores
+    import spread.machine
+    from spread.machine import usable_cores
 
-    monkeypatch.setattr(demo, "busy_cores", lambda: 0.0)  # every core free: the runs go to processes
+    monkeypatch.setattr(spread.machine, "busy_cores", lambda: 0.0)  # all cores free: runs go to processes
     out, data = tmp_path / "demo", tmp_path / "data"
     assert main(["quickstart", "--preset", "smoke", "--out", str(out), "--data", str(data)]) == 0
     printed = capsys.readouterr().out
@@ -79,17 +79,17 @@ def test_demo_refuses_a_benchmark_without_scripted_demos(tmp_path: Path, capsys)
     assert "not an embedded benchmark" in capsys.readouterr().err
 
 
-def test_training_threads_leave_busy_cores_alone(monkeypatch) -> None:
-    import spread.commands.quickstart as demo
+def test_free_cores_leave_busy_cores_alone(monkeypatch) -> None:
+    import spread.machine as machine
 
-    assert 0.0 <= demo.busy_cores(0.05) <= (os.cpu_count() or 1) + 1e-9
-    monkeypatch.setattr(demo.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
-    monkeypatch.setattr(demo, "busy_cores", lambda: 0.1)
-    assert demo.training_threads() == 2
-    monkeypatch.setattr(demo, "busy_cores", lambda: 1.2)
-    assert demo.training_threads() == 1
-    monkeypatch.setattr(demo, "busy_cores", lambda: 7.0)
-    assert demo.training_threads() == 1  # never fewer than one
+    assert 0.0 <= machine.busy_cores(0.05) <= (os.cpu_count() or 1) + 1e-9
+    monkeypatch.setattr(machine.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(machine, "busy_cores", lambda: 0.1)
+    assert machine.free_cores() == 2
+    monkeypatch.setattr(machine, "busy_cores", lambda: 1.2)
+    assert machine.free_cores() == 1
+    monkeypatch.setattr(machine, "busy_cores", lambda: 7.0)
+    assert machine.free_cores() == 1  # never fewer than one
 
 
 def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
@@ -104,7 +104,7 @@ def test_demo_estimate_multiplies_its_schedule_by_a_measured_step(
     monkeypatch.setattr(
         demo, "step_seconds", lambda cfg, batch_size, teacher: 0.001 * batch_size + 0.01 * teacher
     )
-    monkeypatch.setattr("spread.sweep.usable_cores", lambda: 2)
+    monkeypatch.setattr("spread.machine.usable_cores", lambda: 2)
     estimate = demo.announce_estimate(specs, tmp_path / "no_demos")
     steps = -(-50 * demo.WINDOWS_PER_DEMO[demo.DEMO_BENCHMARK] // 32)  # per pass over 50 demos
     # 25 passes of stage 0 once at 32 (the sweep shares it); 5 of stage 1 at 32 (Sequential) or 64

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import time
 import traceback
@@ -35,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from spread.machine import usable_cores
 from spread.results import RESULTS_FILE, ResultsError, read_results
 
 REQUEST_FILE = "sweep_request.json"  # what the sweep asked of a run folder, to recognise it again
@@ -400,11 +400,6 @@ def prepare_demos(specs: list[RunSpec], out: Path, log=print) -> None:
             bench, Path(demo_dir), tasks=tasks, num_demos=n_demos, image_size=image_size,
             workers=workers if workers > 1 else 0,
         )  # fmt: skip
-
-
-def usable_cores() -> int:
-    """The CPU cores this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _execute(spec: RunSpec, out: Path, force: bool, run_fn: RunFn, threads: int = 0) -> Outcome:

@@ -129,6 +129,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--device", type=_device, default="cpu", help="torch device of the policy: cpu, cuda, cuda:N, auto"
     )
+    parser.add_argument(
+        "--threads",
+        type=_positive,
+        default=1,
+        help="torch CPU threads of the policy (default 1: the env workers take the other cores; torch's "
+        "default of one per core took 122 s instead of 15 for 10 episodes beside two training runs)",
+    )
     parser.add_argument("--out", type=Path, help="folder for eval.json (default: RUN/eval/<benchmark>_...)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -486,6 +493,7 @@ def tasks_done_before(path: Path, record: dict, planned: list[tuple]) -> list[di
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
+    import torch
     from tqdm.auto import tqdm
 
     from spread.algos import build_method
@@ -499,6 +507,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     plan = plan_evaluation(args)
+    torch.set_num_threads(args.threads)
     cfg, bench, saved = plan.cfg, plan.bench, plan.saved
     out = args.out or saved.run_dir / "eval" / f"{bench.name}_stage{saved.stage}_{plan.label}"
     check_folder(out)

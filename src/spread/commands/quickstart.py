@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import sys
 import time
 from pathlib import Path
@@ -80,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from spread.cli import debug_enabled
+    from spread.machine import free_cores
     from spread.report import build_report
     from spread.sweep import RunSpec, SweepError, run_sweep, train_run
 
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         RunSpec(args.benchmark, algo, args.seed, args.preset, overrides, demo_root=data_root)
         for algo in DEMO_ALGOS
     ]
-    free = training_threads()
+    free = free_cores()
     # one run per free core at 1 thread each: two such runs train ~2x the steps of one at 2 threads
     # (benchmarks/bench_threads.py); on one free core, one run after another. The shared first stage,
     # which the other runs wait for, trains on every free core (212-243 s against 277 at 1 thread)
@@ -231,7 +231,7 @@ def estimate_seconds(
     process that frees first.
     """
     from spread.algos import build_method
-    from spread.sweep import usable_cores
+    from spread.machine import usable_cores
     from spread.training import resolve_config
     from spread.training.runtime import torch_threads
 
@@ -260,45 +260,6 @@ def estimate_seconds(
     for seconds in later_stages:
         free_at[free_at.index(min(free_at))] += seconds
     return record_s + first_stage + max(free_at), step_s
-
-
-def training_threads() -> int:
-    """Torch threads for the demo: the cores other work leaves free, at least one.
-
-    torch's default (one per core) collapses on a busy machine: at load average ~10 on 2 cores a
-    training step took 6.0 s with 2 threads and 0.7 s with 1 (threads spin-wait for each other).
-    "Busy" is measured now (CPU time over half a second), not by the load average, which still
-    counts the `pip install` that README's command ran just before.
-    """
-    from spread.sweep import usable_cores
-
-    cores = usable_cores()
-    busy = busy_cores()
-    return max(1, min(cores, round(cores - busy)))
-
-
-def busy_cores(interval: float = 0.5) -> float:
-    """How many cores other processes keep busy, from two reads of /proc/stat (Linux); else the
-    1-minute load average."""
-
-    def read() -> tuple[int, int] | None:
-        try:
-            with open("/proc/stat") as f:
-                fields = [int(v) for v in f.readline().split()[1:]]
-        except (OSError, ValueError):
-            return None
-        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-        return sum(fields), idle
-
-    first = second = read()
-    if first is not None:
-        time.sleep(interval)
-        second = read()
-    if second is None:
-        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    total, idle = second[0] - first[0], second[1] - first[1]
-    n_cpus = os.cpu_count() or 1
-    return n_cpus * (total - idle) / total if total > 0 else 0.0
 
 
 def _log(start: float):
