@@ -124,6 +124,7 @@ def test_probe_policy_refuses_a_hierarchical_policy_in_one_line(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_swap_prints_a_scene_by_instruction_table(grid):
     out = probe(grid / "tabletop_object" / "er" / "seed0", "--swap")
     rows = [line for line in out.splitlines() if line.startswith("task ")]
@@ -131,6 +132,7 @@ def test_probe_policy_swap_prints_a_scene_by_instruction_table(grid):
     assert "policy.text_norm=none" in out  # the smoke preset keeps the raw embeddings
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_reevaluates_every_learnt_task_with_several_seeds(grid):
     out = probe(grid / "tabletop_object" / "sequential" / "seed0", "--seeds", "2")
     rows = [line for line in out.splitlines() if line.startswith("task ")]
@@ -148,6 +150,7 @@ def copy_run(grid, method, tmp_path, **changes):
     return run_dir, results
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_reproduce_replays_the_success_matrix_row_and_the_selection(grid, tmp_path):
     run_dir, results = copy_run(grid, "sequential", tmp_path)
     out = probe(run_dir, "--reproduce")
@@ -170,6 +173,7 @@ def test_probe_policy_reproduce_replays_the_success_matrix_row_and_the_selection
     assert result.returncode == 1 and "[1][0]" in result.stdout and "DIFFERENT" in result.stdout
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_bn_draws_replays_the_selection_under_redrawn_statistics(grid, tmp_path):
     run_dir, results = copy_run(grid, "sequential", tmp_path)
     before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
@@ -188,6 +192,7 @@ def test_probe_policy_bn_draws_replays_the_selection_under_redrawn_statistics(gr
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # nothing written
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_instruction_sensitivity_matches_the_language_token_computed_directly(grid, tmp_path):
     from spread.benchmarks import get_benchmark
     from spread.models.text import task_embeddings
@@ -262,6 +267,7 @@ def test_probe_policy_open_loop_reads_each_step_from_the_window_evaluation_would
         assert torch.equal(truth[t], dataset.frames["actions"][t])
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_checkpoint_probes_the_newest_checkpoint_s_policy(grid, tmp_path):
     from spread.training.checkpoint import CheckpointStore, load_policy, save_policy
 
@@ -287,6 +293,7 @@ def test_probe_policy_checkpoint_probes_the_newest_checkpoint_s_policy(grid, tmp
     assert result.returncode == 2 and "has no checkpoint" in result.stderr
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_probe_policy_instruction_sensitivity_asks_a_one_task_policy_about_the_tasks_to_come(grid):
     run_dir = grid / "tabletop_object" / "spread" / "seed0"
     script = str(EXPERIMENTS / "probe_policy.py")
@@ -397,6 +404,7 @@ def retrain(run_dir, out, *args):
     )
 
 
+@pytest.mark.slow  # a diagnostic's whole pass over a trained run: 14-62 s
 def test_retrain_stage_trains_from_the_saved_policy_and_scores_every_epoch(grid, tmp_path):
     run_dir = grid / "tabletop_object" / "sequential" / "seed0"
     out = tmp_path / "retrained"
