@@ -735,12 +735,19 @@ def test_runs_of_other_first_stages_are_not_paired(tmp_path: Path) -> None:
 
 
 def test_report_writes_the_paired_table_figure_and_summary(tmp_path: Path) -> None:
+    from spread.report.paired import paired_comparisons
+
     root, _, _ = _paired_root(tmp_path)
     report = build_report([root], tmp_path / "report", default_config=default_config)
     text = report.index.read_text()
     assert "Paired differences over shared first stages" in text and "| SPREAD − ER | 6 |" in text
     assert "| comparison | blocks | agentview drift | eye_in_hand drift | language drift |" in text
     assert (tmp_path / "report" / "figures" / "paired_auc.png").exists()
+    (comparison,) = paired_comparisons(group_runs(load_runs([root]).runs, default_config)[0])
+    d = comparison.stats["auc"].differences  # goal 10, 11, 12, then object 10, 11, 12
+    assert f"| SPREAD − ER | tabletop_object seed 11 | {d[4]:+.1f} |" in text  # each block's row
+    goal = f"{np.mean(d[:3]):+.1f} ({min(d[:3]):+.1f} to {max(d[:3]):+.1f})"
+    assert f"| SPREAD − ER | tabletop_goal | 3 | {goal} |" in text  # each benchmark's mean and range
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
     (paired,) = summary["groups"][0]["paired"]
     assert (

@@ -197,7 +197,45 @@ def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
         auc = c.stats.get("auc")
         cells.append("–" if auc is None else f"{auc.p:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
-    return lines + [""] + _drift_markdown(comparisons)
+    return lines + [""] + _drift_markdown(comparisons) + _blocks_markdown(comparisons)
+
+
+def _blocks_markdown(comparisons: list[PairedComparison]) -> list[str]:
+    """Each comparison's differences block by block, then, where its blocks span several
+    benchmarks, each benchmark's mean and range (a few blocks each: no interval)."""
+    header = ["comparison", "block"] + [PAIRED_QUANTITIES[q][0] for q in PAIRED_QUANTITIES]
+    lines = ["Per block (differences in the same units):", "", *_table_head(header)]
+    per_benchmark: list[str] = []
+    for c in comparisons:
+        quantities = [q for q in PAIRED_QUANTITIES if q in c.stats]
+        for i, block in enumerate(c.blocks):
+            cells = [f"{c.a} − {c.b}", block]
+            cells += [f"{c.stats[q].differences[i]:+.1f}" if q in c.stats else "–" for q in PAIRED_QUANTITIES]
+            lines.append("| " + " | ".join(cells) + " |")
+        benchmarks = sorted({block.rsplit(" seed ", 1)[0] for block in c.blocks})
+        if len(benchmarks) < 2:
+            continue
+        for benchmark in benchmarks:
+            rows = [i for i, block in enumerate(c.blocks) if block.rsplit(" seed ", 1)[0] == benchmark]
+            cells = [f"{c.a} − {c.b}", benchmark, str(len(rows))]
+            for q in PAIRED_QUANTITIES:
+                if q not in quantities:
+                    cells.append("–")
+                    continue
+                values = [c.stats[q].differences[i] for i in rows]
+                cells.append(f"{np.mean(values):+.1f} ({min(values):+.1f} to {max(values):+.1f})")
+            per_benchmark.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    if per_benchmark:
+        header = ["comparison", "benchmark", "blocks"] + [PAIRED_QUANTITIES[q][0] for q in PAIRED_QUANTITIES]
+        lines += [
+            "Per benchmark: the mean difference (smallest to largest block), without an interval",
+            "",
+            *_table_head(header),
+            *per_benchmark,
+            "",
+        ]
+    return lines
 
 
 def _drift_markdown(comparisons: list[PairedComparison]) -> list[str]:
