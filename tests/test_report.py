@@ -734,6 +734,41 @@ def test_runs_of_other_first_stages_are_not_paired(tmp_path: Path) -> None:
     assert comparison.blocks == ["tabletop_object seed 10", "tabletop_object seed 11"]
 
 
+def test_methods_that_never_share_a_first_stage_are_paired_by_seed(tmp_path: Path) -> None:
+    """LOTUS learns its own first stage: against ER it is paired by benchmark and seed, labelled so,
+    while ER and SPREAD, which share theirs, stay paired by first stage."""
+    from spread.report.paired import paired_comparisons
+
+    root, auc = tmp_path / "runs", {}
+    for seed in (10, 11):
+        for algo in ("er", "spread", "lotus"):
+            key = f"{'lotus' if algo == 'lotus' else 'shared'}/{seed}"
+            results = synthetic_results(algo, seed, first_stage={"key": key})
+            if algo == "lotus":
+                results["drift"] = {}  # a hierarchical policy records no drift
+            auc[algo, seed] = results["metrics"]["auc"]
+            write_run(root, results)
+    (group,) = group_runs(load_runs([root]).runs, default_config)
+    comparisons = {(c.a, c.b): c for c in paired_comparisons(group)}
+    assert comparisons["SPREAD", "ER"].by == "first stage"
+    lotus = comparisons["LOTUS", "ER"]  # the paper's order: ER, BUDS, LOTUS, ..., SPREAD
+    assert lotus.by == "seed" and lotus.blocks == ["tabletop_object seed 10", "tabletop_object seed 11"]
+    expected = [100 * (auc["lotus", s] - auc["er", s]) for s in (10, 11)]
+    np.testing.assert_allclose(lotus.stats["auc"].differences, expected)
+    assert "drift_agentview" not in lotus.stats and comparisons["SPREAD", "LOTUS"].by == "seed"
+    build_report([root], tmp_path / "report", default_config=default_config, figures=False)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "Paired by seed only" in text and "| LOTUS − ER (by seed) | 2 |" in text
+    assert "| SPREAD − ER | 2 |" in text  # still in the first-stage table
+    (tmp_path / "one").mkdir()  # one seed: the difference alone, no interval and no p
+    for algo in ("er", "lotus"):
+        write_run(tmp_path / "one", synthetic_results(algo, 10, first_stage={"key": f"{algo}/10"}))
+    build_report([tmp_path / "one"], tmp_path / "report1", default_config=default_config, figures=False)
+    line = next(x for x in (tmp_path / "report1" / "report.md").read_text().splitlines()
+                if x.startswith("| LOTUS − ER (by seed) | 1 |"))  # fmt: skip
+    assert "[" not in line and line.endswith("| – |")
+
+
 def test_report_writes_the_paired_table_figure_and_summary(tmp_path: Path) -> None:
     from spread.report.paired import paired_comparisons
 

@@ -136,6 +136,8 @@ PAPER_METHOD_NAMES = {
     "sequential": "Sequential",
     "ewc": "EWC",
     "er": "ER",
+    "buds": "BUDS",
+    "lotus": "LOTUS",
     "packnet": "PackNet",
     "multitask": "Multitask",
     "m2distill": "M2Distill",
@@ -163,7 +165,7 @@ def variant_label(algo: str, diff: dict[str, Any], paper_name: bool = True) -> s
 
 
 # Table rows and figure legends list methods in the paper's order, baselines first.
-PAPER_METHOD_ORDER = ("sequential", "ewc", "er", "packnet", "m2distill", "spread")
+PAPER_METHOD_ORDER = ("sequential", "ewc", "er", "buds", "lotus", "packnet", "m2distill", "spread")
 
 
 # The paper's Table I column order; other suites follow alphabetically, each family together.

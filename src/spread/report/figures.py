@@ -438,7 +438,7 @@ def paired_figure(group: ReportGroup, comparisons: list[PairedComparison], out_d
         ax.errorbar(x + 0.25, stat.mean, yerr=[[stat.mean - low], [high - stat.mean]] if stat.n > 1 else None,
                     fmt="_", color="C3", markersize=16, capsize=4, zorder=4)  # fmt: skip
     ax.axhline(0, color="0.3", lw=0.8)
-    names = [textwrap.fill(f"{c.a} − {c.b}", 26) for c in shown]
+    names = [textwrap.fill(c.name, 26) for c in shown]
     ax.set_xticks(range(len(shown)), names, fontsize=7)
     ax.set_xlim(-0.6, len(shown) - 0.4)
     ax.set_ylabel("AUC difference per block (points)")

@@ -121,6 +121,11 @@ class PairedComparison:
     b: str
     blocks: list[str]  # "benchmark seed s"
     stats: dict[str, PairedStat] = field(default_factory=dict)
+    by: str = "first stage"  # or "seed": the two never shared a first stage, so blocks are seeds
+
+    @property
+    def name(self) -> str:
+        return f"{self.a} − {self.b}" + (" (by seed)" if self.by == "seed" else "")
 
 
 def block_of(run: RunResult) -> str:
@@ -145,33 +150,47 @@ def _value(run: RunResult, quantity: str) -> float | None:
 
 def paired_comparisons(group: ReportGroup) -> list[PairedComparison]:
     """Every two variants of ``group`` that share at least two blocks, later method minus earlier
-    (the paper's order: SPREAD minus ER), each with its per-block differences."""
-    by_block: dict[str, dict[str, tuple[RunResult, str]]] = {}  # block -> variant label -> run
+    (the paper's order: SPREAD minus ER), each with its per-block differences.
+
+    Two methods' default variants that never share a first stage (BUDS and LOTUS learn their own;
+    so do runs made apart) are paired by benchmark and seed instead, from one seed on: the same
+    demonstrations, data order and evaluation seeds, but each its own first stage, whose share of
+    the difference the pairing then keeps (``by="seed"``).
+    """
+    by_block: dict[str, dict[str, RunResult]] = {}  # block -> variant label -> run
+    by_seed: dict[str, dict[str, RunResult]] = {}  # "benchmark seed s" -> default variant -> run
     order: dict[str, tuple] = {}
+    defaults = {variant.label for variant in group.variants if not variant.diff}
     for variant in group.variants:
         order[variant.label] = (method_sort_key(variant.label), bool(variant.diff), variant.label)
         for run in variant.runs:
             if run.success_matrix and run.curves and run.curves[0]:
-                by_block.setdefault(block_of(run), {})[variant.label] = (run, _block_label(run))
+                by_block.setdefault(block_of(run), {})[variant.label] = run
+                by_seed.setdefault(_block_label(run), {})[variant.label] = run
     labels = sorted(order, key=order.get)
     comparisons = []
     for first, second in itertools.combinations(labels, 2):
         a, b = second, first  # the later method minus the earlier one
-        shared = [block for block, members in by_block.items() if a in members and b in members]
-        if len(shared) < 2:
-            continue
-        shared.sort(key=lambda block: by_block[block][a][1])
-        comparison = PairedComparison(a, b, [by_block[block][a][1] for block in shared])
-        scales = {q: scale for q, (_, scale) in PAIRED_QUANTITIES.items()} | dict.fromkeys(
-            DRIFT_QUANTITIES, 1.0
-        )
-        for quantity, scale in scales.items():
-            runs = [(by_block[block][a][0], by_block[block][b][0]) for block in shared]
-            pairs = [(_value(run_a, quantity), _value(run_b, quantity)) for run_a, run_b in runs]
-            if all(x is not None and y is not None for x, y in pairs):
-                comparison.stats[quantity] = PairedStat(quantity, [scale * (x - y) for x, y in pairs])
-        comparisons.append(comparison)
+        shared = [members for members in by_block.values() if a in members and b in members]
+        if len(shared) >= 2:
+            comparisons.append(_compare(a, b, shared, "first stage"))
+        elif not shared and {a, b} <= defaults:
+            seeds = [members for members in by_seed.values() if a in members and b in members]
+            if seeds:
+                comparisons.append(_compare(a, b, seeds, "seed"))
     return comparisons
+
+
+def _compare(a: str, b: str, blocks: list[dict[str, RunResult]], by: str) -> PairedComparison:
+    """``a`` minus ``b`` over ``blocks`` (each: variant label -> run), in block-label order."""
+    blocks = sorted(blocks, key=lambda members: _block_label(members[a]))
+    comparison = PairedComparison(a, b, [_block_label(members[a]) for members in blocks], by=by)
+    scales = {q: scale for q, (_, scale) in PAIRED_QUANTITIES.items()} | dict.fromkeys(DRIFT_QUANTITIES, 1.0)
+    for quantity, scale in scales.items():
+        pairs = [(_value(members[a], quantity), _value(members[b], quantity)) for members in blocks]
+        if all(x is not None and y is not None for x, y in pairs):
+            comparison.stats[quantity] = PairedStat(quantity, [scale * (x - y) for x, y in pairs])
+    return comparison
 
 
 def _block_label(run: RunResult) -> str:
@@ -189,14 +208,28 @@ def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
         "Each block is one first stage that both methods loaded; mean difference [95 % t-interval]"
         " over the blocks (metrics in points, fresh tasks in tasks), and the two-sided sign-flip"
         " p-value of the AUC difference.",
-        "",
-        *_table_head(header),
     ]
-    for c in comparisons:
+
+    def row(c: PairedComparison) -> str:
         cells = _row_cells(c, PAIRED_QUANTITIES, digits=1)
         auc = c.stats.get("auc")
-        cells.append("–" if auc is None else f"{auc.p:.3f}")
-        lines.append("| " + " | ".join(cells) + " |")
+        cells.append("–" if auc is None or auc.n < 2 else f"{auc.p:.3f}")
+        return "| " + " | ".join(cells) + " |"
+
+    first_stage = [row(c) for c in comparisons if c.by == "first stage"]
+    if first_stage:
+        lines += ["", *_table_head(header), *first_stage]
+    by_seed = [row(c) for c in comparisons if c.by == "seed"]
+    if by_seed:
+        lines += [
+            "",
+            "Paired by seed only (the two methods never shared a first stage: the same demonstrations,"
+            " data order and evaluation seeds, but each difference also holds the two first stages';"
+            " no interval from one block):",
+            "",
+            *_table_head(header),
+            *by_seed,
+        ]
     return lines + [""] + _drift_markdown(comparisons) + _blocks_markdown(comparisons)
 
 
@@ -209,7 +242,7 @@ def _blocks_markdown(comparisons: list[PairedComparison]) -> list[str]:
     for c in comparisons:
         quantities = [q for q in PAIRED_QUANTITIES if q in c.stats]
         for i, block in enumerate(c.blocks):
-            cells = [f"{c.a} − {c.b}", block]
+            cells = [c.name, block]
             cells += [f"{c.stats[q].differences[i]:+.1f}" if q in c.stats else "–" for q in PAIRED_QUANTITIES]
             lines.append("| " + " | ".join(cells) + " |")
         benchmarks = sorted({block.rsplit(" seed ", 1)[0] for block in c.blocks})
@@ -217,7 +250,7 @@ def _blocks_markdown(comparisons: list[PairedComparison]) -> list[str]:
             continue
         for benchmark in benchmarks:
             rows = [i for i, block in enumerate(c.blocks) if block.rsplit(" seed ", 1)[0] == benchmark]
-            cells = [f"{c.a} − {c.b}", benchmark, str(len(rows))]
+            cells = [c.name, benchmark, str(len(rows))]
             for q in PAIRED_QUANTITIES:
                 if q not in quantities:
                     cells.append("–")
@@ -262,19 +295,20 @@ def _table_head(header: list[str]) -> list[str]:
 
 def _row_cells(c: PairedComparison, quantities, digits: int) -> list[str]:
     """The comparison, its block count, and each quantity's mean [95 % interval] ("–" where absent)."""
-    cells = [f"{c.a} − {c.b}", str(len(c.blocks))]
+    cells = [c.name, str(len(c.blocks))]
     for quantity in quantities:
         stat = c.stats.get(quantity)
         if stat is None:
             cells.append("–")
             continue
         low, high = stat.interval
-        cells.append(f"{stat.mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]")
+        interval = f" [{low:+.{digits}f}, {high:+.{digits}f}]" if stat.n > 1 else ""
+        cells.append(f"{stat.mean:+.{digits}f}{interval}")
     return cells
 
 
 def paired_summary(comparisons: list[PairedComparison]) -> list[dict]:
     return [
-        {"a": c.a, "b": c.b, "blocks": c.blocks, **{q: s.to_dict() for q, s in c.stats.items()}}
+        {"a": c.a, "b": c.b, "by": c.by, "blocks": c.blocks, **{q: s.to_dict() for q, s in c.stats.items()}}
         for c in comparisons
     ]
