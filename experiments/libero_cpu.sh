@@ -6,8 +6,11 @@
 # evaluation is archived into ARCHIVE; rerun the same command to resume (on a fresh machine too:
 # archived runs are skipped, an interrupted one resumes from its checkpoint).
 #
-# Usage: [METHODS="sequential spread er"] [BENCH=libero_object] [PRESET=libero-cpu] [EPISODES=20]
-#        experiments/libero_cpu.sh [OUT] [ARCHIVE]
+# Usage: [METHODS="sequential spread er"] [SEEDS="0"] [BENCH=libero_object] [PRESET=libero-cpu]
+#        [EPISODES=20] experiments/libero_cpu.sh [OUT] [ARCHIVE]
+#   issue 37's LIBERO arm (docs/findings.md section 0): METHODS="er spread" SEEDS="10 11"
+#   experiments/libero_cpu.sh runs/libero37 docs/results/libero37 (ER trains each seed's first
+#   stage, SPREAD loads it)
 #   OUT      run folders and the demonstration cache (default runs/libero24)
 #   ARCHIVE  results.json and eval_*.json of finished runs, kept in the repository
 #            (default docs/results/libero24)
@@ -17,6 +20,7 @@ set -euo pipefail
 OUT="${1:-runs/libero24}"
 ARCHIVE="${2:-docs/results/libero24}"
 read -r -a METHODS <<< "${METHODS:-sequential spread}"
+read -r -a SEEDS <<< "${SEEDS:-0}"
 BENCH="${BENCH:-libero_object}"
 PRESET="${PRESET:-libero-cpu}"
 EPISODES="${EPISODES:-20}"
@@ -30,7 +34,7 @@ python "$HERE/archive_runs.py" --restore "$OUT" "$ARCHIVE"   # a fresh machine: 
 # then loads (spread/training/first_stage.py); each run is archived as soon as it finishes, and all
 # runs are trained before any is evaluated, so a cut-off session still has every success matrix
 for method in "${METHODS[@]}"; do
-  spread sweep --benchmarks "$BENCH" --algos "$method" --seeds 0 --preset "$PRESET" --out "$OUT" \
+  spread sweep --benchmarks "$BENCH" --algos "$method" --seeds "${SEEDS[@]}" --preset "$PRESET" --out "$OUT" \
     --backend sequential --no-report
   python "$HERE/archive_runs.py" "$OUT" "$ARCHIVE" --policies --first-stages > /dev/null  # eval anywhere, one first stage
 done
@@ -38,8 +42,8 @@ done
 # held-out states first for every run (what the success matrix cannot show), then the official ones;
 # an evaluation cut off by the end of a session resumes at its next task when this runs again
 for mode in heldout official; do
-  # <method>/seed0, or <method>/<variant>/seed0 for a run with a variant
-  for run in "$OUT/$BENCH"/*/seed0 "$OUT/$BENCH"/*/*/seed0; do
+  # <method>/seed<k>, or <method>/<variant>/seed<k> for a run with a variant
+  for run in "$OUT/$BENCH"/*/seed* "$OUT/$BENCH"/*/*/seed*; do
     [ -d "$run" ] || continue   # a glob that matched nothing
     rel="${run#"$OUT"/}"
     dest="$ARCHIVE/$rel/eval_$mode.json"

@@ -676,6 +676,16 @@ def test_paired37_runs_the_preregistered_blocks(tmp_path, phases, expected):
     assert all(suites in s and "--preset long" in s for s in sweeps)
 
 
+def test_libero_cpu_runs_issue_37_s_arm_one_method_at_a_time_over_its_seeds(tmp_path):
+    """METHODS="er spread" SEEDS="10 11": ER (which trains each seed's first stage) before SPREAD."""
+    sweeps = _recorded_sweeps(tmp_path, "libero_cpu.sh", METHODS="er spread", SEEDS="10 11")
+    in_order = [
+        line for line in (tmp_path / "calls.txt").read_text().splitlines() if line.startswith("sweep")
+    ]
+    assert [s.split(" --algos ")[1].split()[0] for s in in_order] == ["er", "spread"]
+    assert all("--seeds 10 11 --preset libero-cpu" in s and "--benchmarks libero_object" in s for s in sweeps)
+
+
 def test_skills40_runs_lotus_and_buds_at_a_paired_block_s_seed(tmp_path):
     """Issue 40's runs: one `long` LOTUS and one BUDS run on tabletop_object, at the seed of the
     paired experiment's tabletop_object block (10), so they sit beside its ER and SPREAD."""
