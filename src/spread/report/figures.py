@@ -30,7 +30,7 @@ from spread.report.aggregate import (  # noqa: E402
     per_task_metric,
     seen_success_per_step,
 )
-from spread.report.paired import PairedComparison  # noqa: E402
+from spread.report.paired import PairedComparison, block_benchmark  # noqa: E402
 from spread.report.tables import ablation_row_label  # noqa: E402
 from spread.results import METRIC_NAMES, RunResult  # noqa: E402
 
@@ -423,12 +423,12 @@ def paired_figure(group: ReportGroup, comparisons: list[PairedComparison], out_d
     if not shown:
         return []
     fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(shown), 4.2))
-    suites = sorted({block.rsplit(" seed ", 1)[0] for c in shown for block in c.blocks})
+    suites = sorted({block_benchmark(block) for c in shown for block in c.blocks})
     markers, labelled = dict(zip(suites, "osD^v<>")), set()
     for x, comparison in enumerate(shown):
         stat = comparison.stats["auc"]
         for offset, (block, value) in enumerate(zip(comparison.blocks, stat.differences)):
-            suite = block.rsplit(" seed ", 1)[0]
+            suite = block_benchmark(block)
             jitter = (offset - (stat.n - 1) / 2) * min(0.05, 0.5 / stat.n)
             label = None if suite in labelled else suite
             labelled.add(suite)

@@ -33,6 +33,8 @@ PAIRED_QUANTITIES: dict[str, tuple[str, float]] = {
 }
 # and each modality's mean drift over task changes, in its own table (lower: its features moved less)
 DRIFT_QUANTITIES: dict[str, str] = {f"drift_{m}": m for m in DRIFT_MODALITIES}
+# every quantity's factor to the tables' units (drift as it is)
+SCALES = {q: scale for q, (_, scale) in PAIRED_QUANTITIES.items()} | dict.fromkeys(DRIFT_QUANTITIES, 1.0)
 EXACT_UP_TO = 16  # blocks: 2^16 sign assignments are enumerated; beyond, SAMPLED_FLIPS are drawn
 SAMPLED_FLIPS = 200_000
 
@@ -185,8 +187,7 @@ def _compare(a: str, b: str, blocks: list[dict[str, RunResult]], by: str) -> Pai
     """``a`` minus ``b`` over ``blocks`` (each: variant label -> run), in block-label order."""
     blocks = sorted(blocks, key=lambda members: _block_label(members[a]))
     comparison = PairedComparison(a, b, [_block_label(members[a]) for members in blocks], by=by)
-    scales = {q: scale for q, (_, scale) in PAIRED_QUANTITIES.items()} | dict.fromkeys(DRIFT_QUANTITIES, 1.0)
-    for quantity, scale in scales.items():
+    for quantity, scale in SCALES.items():
         pairs = [(_value(members[a], quantity), _value(members[b], quantity)) for members in blocks]
         if all(x is not None and y is not None for x, y in pairs):
             comparison.stats[quantity] = PairedStat(quantity, [scale * (x - y) for x, y in pairs])
@@ -195,6 +196,11 @@ def _compare(a: str, b: str, blocks: list[dict[str, RunResult]], by: str) -> Pai
 
 def _block_label(run: RunResult) -> str:
     return f"{run.benchmark} seed {run.seed}"
+
+
+def block_benchmark(block: str) -> str:
+    """The benchmark of a block label ("tabletop_goal seed 10" -> "tabletop_goal")."""
+    return block.rsplit(" seed ", 1)[0]
 
 
 def paired_markdown(comparisons: list[PairedComparison]) -> list[str]:
@@ -240,19 +246,18 @@ def _blocks_markdown(comparisons: list[PairedComparison]) -> list[str]:
     lines = ["Per block (differences in the same units):", "", *_table_head(header)]
     per_benchmark: list[str] = []
     for c in comparisons:
-        quantities = [q for q in PAIRED_QUANTITIES if q in c.stats]
         for i, block in enumerate(c.blocks):
             cells = [c.name, block]
             cells += [f"{c.stats[q].differences[i]:+.1f}" if q in c.stats else "–" for q in PAIRED_QUANTITIES]
             lines.append("| " + " | ".join(cells) + " |")
-        benchmarks = sorted({block.rsplit(" seed ", 1)[0] for block in c.blocks})
+        benchmarks = sorted({block_benchmark(block) for block in c.blocks})
         if len(benchmarks) < 2:
             continue
         for benchmark in benchmarks:
-            rows = [i for i, block in enumerate(c.blocks) if block.rsplit(" seed ", 1)[0] == benchmark]
+            rows = [i for i, block in enumerate(c.blocks) if block_benchmark(block) == benchmark]
             cells = [c.name, benchmark, str(len(rows))]
             for q in PAIRED_QUANTITIES:
-                if q not in quantities:
+                if q not in c.stats:
                     cells.append("–")
                     continue
                 values = [c.stats[q].differences[i] for i in rows]
