@@ -388,6 +388,16 @@ def test_negative_workers_are_refused(tmp_path, capsys):
     assert exit_.value.code == 2 and "argument --workers: must be >= 0; got -1" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "value, message", [("0", "must be >= 1; got 0"), ("two", "'two' is not a whole number")]
+)
+def test_threads_below_one_or_not_a_number_are_refused(tmp_path, capsys, value, message):
+    run_dir = run_with_config(tmp_path, edited_config())
+    with pytest.raises(SystemExit) as exit_:
+        main(["eval", str(run_dir), "--threads", value])
+    assert exit_.value.code == 2 and f"argument --threads: {message}" in capsys.readouterr().err
+
+
 def test_an_out_that_is_a_file_is_refused_in_one_line(trained, tmp_path, capsys):
     file = tmp_path / "file"
     file.write_text("not a folder")

@@ -70,7 +70,10 @@ def _init_states_arg(text: str) -> str | list[int]:
 
 
 def _at_least(text: str, low: int) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:  # argparse would name the type function ("invalid _positive value")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
     if value < low:
         raise argparse.ArgumentTypeError(f"must be >= {low}; got {value}")
     return value
